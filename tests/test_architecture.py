@@ -1,0 +1,47 @@
+"""The layering of the architecture: each layer imports only the layers above it."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parent.parent / "tchi_web"
+# Layer of each subpackage or top-level module; a module may import only lower numbers.
+LAYERS = {"core": 1, "haptics": 2, "devices": 3, "app": 4, "cli": 4, "__main__": 4}
+THIRD_PARTY = {1: {"numpy"}, 2: {"numpy", "trimesh"}, 3: {"numpy", "trimesh", "serial"}}
+
+
+def layer_of(path: Path) -> int:
+    rel = path.relative_to(PACKAGE)
+    return LAYERS[rel.parts[0].removesuffix(".py")] if rel.parts[0] != "__init__.py" else 0
+
+
+def imports(path: Path):
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            yield node.module
+
+
+def test_layers_import_only_layers_above():
+    stdlib = sys.stdlib_module_names
+    for path in PACKAGE.rglob("*.py"):
+        layer = layer_of(path)
+        if layer == 0:
+            continue
+        for name in imports(path):
+            top = name.split(".")[0]
+            if top == "tchi_web":
+                parts = name.split(".")
+                assert len(parts) > 1, f"{path}: import the layer, not the package root"
+                assert LAYERS[parts[1]] <= layer, f"{path} (layer {layer}) imports {name}"
+            elif top not in stdlib and layer in THIRD_PARTY:
+                assert top in THIRD_PARTY[layer], f"{path} (layer {layer}) imports {name}"
+
+
+def test_numeric_core_imports_without_viser_or_trimesh():
+    code = (
+        "import sys, tchi_web; bad = {'viser', 'trimesh'} & set(sys.modules); assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

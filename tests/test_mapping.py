@@ -1,0 +1,230 @@
+"""Force mapping and the available force set."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from scipy.optimize import lsq_linear
+
+from tchi_web import (
+    FORCE_LIMIT_N,
+    STRATEGIES,
+    Geometry,
+    SingularPoseError,
+    TensionLimits,
+    available_force_set,
+    cable_tensions,
+    check_force,
+    forward_kinematics,
+    map_force,
+    statics_jacobian,
+)
+
+PAPER = Geometry(0.8, 0.9)
+LIMITS = TensionLimits(0.22, 16.6)
+POSE = forward_kinematics(PAPER, (0.4, 0.6, 1.0))
+
+coord = st.floats(-1.5, 1.5, allow_nan=False)
+positive_y = st.floats(0.02, 1.5, allow_nan=False)
+component = st.floats(-60.0, 60.0, allow_nan=False)
+any_finite = st.floats(allow_nan=False, allow_infinity=False)
+limits_st = st.tuples(st.floats(0.0, 5.0), st.floats(0.01, 30.0)).map(
+    lambda tt: TensionLimits(tt[0], tt[0] + tt[1])
+)
+
+
+def reference_nearest(A, f, limits):
+    """Independent reference: scipy's bounded-variable least squares."""
+    res = lsq_linear(A, f, bounds=(limits.t_min, limits.t_max), method="bvls", tol=1e-14)
+    return res.x
+
+
+def objective(A, t, f):
+    return float(np.linalg.norm(A @ t - f))
+
+
+@settings(max_examples=300)
+@given(coord, positive_y, coord, component, component, component, limits_st)
+def test_nearest_is_optimal_against_scipy(x, y, z, fx, fy, fz, limits):
+    p = (x, y, z)
+    A = statics_jacobian(PAPER, p)
+    assume(np.linalg.cond(A) < 1e4)
+    f = np.array([fx, fy, fz])
+    mapped = map_force(PAPER, p, f, limits, "nearest")
+    ref = reference_nearest(A, f, limits)
+    assert objective(A, mapped.tensions, f) <= objective(A, ref, f) + 1e-9 * (1 + np.abs(f).max())
+    # Strict convexity: the minimiser is unique, so the tensions agree too.
+    np.testing.assert_allclose(mapped.tensions, ref, atol=1e-6 * (1 + np.abs(f).max()))
+    assert mapped.error == pytest.approx(objective(A, mapped.tensions, f), abs=1e-9)
+
+
+def test_nearest_beats_every_vertex_edge_and_face_sample():
+    """Brute force over a dense sampling of the tension box surface."""
+    rng = np.random.default_rng(7)
+    A = statics_jacobian(PAPER, POSE)
+    grid = np.linspace(LIMITS.t_min, LIMITS.t_max, 41)
+    surface = []
+    for i, bound in itertools.product(range(3), (LIMITS.t_min, LIMITS.t_max)):
+        a, b = np.meshgrid(grid, grid)
+        t = np.empty((a.size, 3))
+        t[:, i] = bound
+        t[:, [k for k in range(3) if k != i]] = np.column_stack([a.ravel(), b.ravel()])
+        surface.append(t)
+    surface = np.concatenate(surface)
+    for _ in range(50):
+        f = rng.normal(scale=20.0, size=3)
+        mapped = map_force(PAPER, POSE, f, LIMITS, "nearest")
+        if mapped.feasible:
+            continue
+        best_sampled = np.min(np.linalg.norm(surface @ A.T - f, axis=1))
+        assert mapped.error <= best_sampled + 1e-9
+
+
+@settings(max_examples=500)
+@given(
+    coord,
+    st.floats(-1.5, 1.5).filter(lambda v: abs(v) >= 1e-6),
+    coord,
+    any_finite,
+    any_finite,
+    any_finite,
+    limits_st,
+    st.sampled_from(STRATEGIES),
+)
+def test_tensions_always_within_limits(x, y, z, fx, fy, fz, limits, strategy):
+    p = (x, y, z)
+    try:
+        mapped = map_force(PAPER, p, (fx, fy, fz), limits, strategy)
+    except SingularPoseError:
+        assume(False)  # P on a base point: no cable direction
+    t = mapped.tensions
+    assert np.all(np.isfinite(t))
+    assert np.all(t >= limits.t_min) and np.all(t <= limits.t_max)
+    np.testing.assert_allclose(
+        mapped.force, statics_jacobian(PAPER, p) @ t, atol=1e-9 * (1 + limits.t_max)
+    )
+
+
+def test_feasible_force_passes_unchanged():
+    f = (-3.0, -9.0, -2.0)
+    assert check_force(PAPER, POSE, f, LIMITS).feasible
+    for strategy in STRATEGIES:
+        mapped = map_force(PAPER, POSE, f, LIMITS, strategy)
+        assert mapped.feasible and mapped.error == 0.0
+        np.testing.assert_allclose(mapped.force, f)
+        np.testing.assert_allclose(mapped.tensions, cable_tensions(PAPER, POSE, f))
+
+
+def test_clamp_clips_the_exact_tensions():
+    f = (-0.5, -1.0, -0.5)  # the paper's Example 2
+    mapped = map_force(PAPER, POSE, f, LIMITS, "clamp")
+    expected = np.clip(cable_tensions(PAPER, POSE, f), LIMITS.t_min, LIMITS.t_max)
+    np.testing.assert_allclose(mapped.tensions, expected)
+    assert mapped.saturated == (2,)
+
+
+def test_scale_is_the_farthest_feasible_point_towards_the_desired_force():
+    rng = np.random.default_rng(3)
+    fs = available_force_set(PAPER, POSE, LIMITS)
+    hits = 0
+    for _ in range(200):
+        f = fs.bias + rng.normal(scale=15.0, size=3)
+        mapped = map_force(PAPER, POSE, f, LIMITS, "scale")
+        direction = f - fs.bias
+        s = np.dot(mapped.force - fs.bias, direction) / np.dot(direction, direction)
+        np.testing.assert_allclose(mapped.force, fs.bias + s * direction, atol=1e-9)
+        assert -1e-12 <= s <= 1.0 + 1e-12
+        if mapped.feasible:
+            assert s == pytest.approx(1.0)
+        elif s > 1e-9:
+            hits += 1
+            beyond = fs.bias + min(1.0, s * 1.001) * direction
+            assert not check_force(PAPER, POSE, beyond, LIMITS).feasible
+    assert hits > 10
+
+
+def test_huge_force_is_shortened_not_overflowed():
+    mapped = map_force(PAPER, POSE, (0.0, -1e300, 0.0), LIMITS, "nearest")
+    reference = map_force(PAPER, POSE, (0.0, -FORCE_LIMIT_N, 0.0), LIMITS, "nearest")
+    np.testing.assert_allclose(mapped.tensions, reference.tensions)
+    assert math.isfinite(mapped.error)
+
+
+@pytest.mark.parametrize(
+    ("position", "desired", "strategy", "match"),
+    [
+        (POSE, (math.nan, 0, 0), "nearest", "desired force"),
+        (POSE, (0, -math.inf, 0), "clamp", "desired force"),
+        ((math.nan, 0.3, 0), (0, -1, 0), "scale", "position"),
+        (POSE, (0, -1, 0), "bogus", "strategy"),
+    ],
+)
+def test_bad_mapping_input(position, desired, strategy, match):
+    with pytest.raises(ValueError, match=match):
+        map_force(PAPER, position, desired, LIMITS, strategy)
+
+
+def test_mapping_on_the_base_plane_is_an_error():
+    with pytest.raises(SingularPoseError):
+        map_force(PAPER, (-0.3, 0.0, -0.2), (0, -1, 0), LIMITS)
+
+
+def test_force_set_vertices_bias_and_margin():
+    fs = available_force_set(PAPER, POSE, LIMITS)
+    A = statics_jacobian(PAPER, POSE)
+    assert fs.vertices.shape == (8, 3)
+    np.testing.assert_allclose(fs.bias, A @ np.full(3, LIMITS.t_min))
+    np.testing.assert_allclose(fs.vertices[7], A @ np.full(3, LIMITS.t_max))
+    np.testing.assert_allclose(fs.vertices[2], A @ [LIMITS.t_min, LIMITS.t_max, LIMITS.t_min])
+    assert fs.margin(fs.centre) == pytest.approx(fs.inscribed_radius)
+    for v in fs.vertices:
+        assert fs.margin(v) == pytest.approx(0.0, abs=1e-9)
+    # Margin sign matches feasibility on random forces; vectorised form agrees.
+    rng = np.random.default_rng(5)
+    forces = fs.centre + rng.normal(scale=10.0, size=(300, 3))
+    margins = fs.margin(forces)
+    feasible = [check_force(PAPER, POSE, f, LIMITS).feasible for f in forces]
+    assert list(margins >= 0) == feasible
+    assert 20 < sum(feasible) < 280
+
+
+def test_margin_is_the_distance_to_the_boundary_inside():
+    fs = available_force_set(PAPER, POSE, LIMITS)
+    rng = np.random.default_rng(11)
+    inside = fs.centre + rng.normal(scale=1.0, size=(50, 3))
+    for f, m in zip(inside, fs.margin(inside), strict=True):
+        if m <= 0:
+            continue
+        # Walking m along every unit direction stays in the set; the nearest facet is at m.
+        dirs = rng.normal(size=(200, 3))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        assert np.all(fs.margin(f + 0.999 * m * dirs) >= -1e-9)
+        t = np.linalg.solve(fs.jacobian, f)
+        slack = np.minimum(t - LIMITS.t_min, LIMITS.t_max - t) * fs.facet_scale
+        i = int(np.argmin(slack))
+        side = 1.0 if t[i] - LIMITS.t_min < LIMITS.t_max - t[i] else -1.0
+        towards = -side * fs.facet_normals[i] * np.sign(fs.facet_normals[i] @ fs.jacobian[:, i])
+        assert fs.margin(f + 1.001 * m * towards) < 0
+
+
+def test_inscribed_ball_is_the_largest():
+    fs = available_force_set(PAPER, POSE, LIMITS)
+    rng = np.random.default_rng(2)
+    dirs = rng.normal(size=(2000, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    assert np.all(fs.margin(fs.centre + 0.999 * fs.inscribed_radius * dirs) >= 0)
+    i = int(np.argmin(fs.facet_scale))
+    assert fs.margin(fs.centre + 1.01 * fs.inscribed_radius * fs.facet_normals[i]) < 0
+    expected = (
+        0.5
+        * (LIMITS.t_max - LIMITS.t_min)
+        * abs(np.linalg.det(fs.jacobian))
+        / max(
+            np.linalg.norm(np.cross(fs.jacobian[:, j], fs.jacobian[:, k]))
+            for j, k in ((1, 2), (2, 0), (0, 1))
+        )
+    )
+    assert fs.inscribed_radius == pytest.approx(expected)
