@@ -6,6 +6,7 @@ Every command reports bad input as one line on stderr and exit status 2, never a
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import sys
@@ -169,7 +170,136 @@ def _solve(args: argparse.Namespace) -> int:
     return 0
 
 
-_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_solve_parser]
+def _inspect_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "inspect",
+        help="summarise a scene file",
+        description="Load and validate a scene and summarise it: device, limits, objects, "
+        "triangles, landmarks and where contact forces cannot be rendered.",
+    )
+    p.add_argument("--scene", required=True, help="scene file (.toml)")
+    p.add_argument(
+        "--force",
+        type=_number,
+        default=2.0,
+        help="contact force along the skin normal for the feasibility share, N (2)",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(run=_inspect)
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from tchi_web.haptics.scene import load_scene
+
+    scene = load_scene(args.scene)
+    feasibility = scene.contact_feasibility(args.force)
+    objects = []
+    for obj in scene.objects:
+        entry = {
+            "name": obj.name,
+            "type": obj.kind,
+            "triangles": 0 if obj.mesh is None else len(obj.mesh.faces),
+        }
+        entry.update({f"{k}_triangles": len(m.faces) for k, m in obj.extra.items()})
+        if obj.name in feasibility:
+            entry["contact_feasible_share"] = float(feasibility[obj.name].mean())
+        objects.append(entry)
+    landmarks = {}
+    sites = {}
+    if scene.anatomy is not None:
+        landmarks = {
+            k: {"bone": v["bone"], "skin": v["skin"], "normal": v["normal"]}
+            for k, v in scene.anatomy.landmarks.items()
+        }
+        sites = {
+            k: {"skin": v["skin"], "normal": v["normal"]} for k, v in scene.anatomy.sites.items()
+        }
+    result = {
+        "scene": str(args.scene),
+        "title": scene.title,
+        "geometry": {"lx": scene.geometry.lx, "lz": scene.geometry.lz},
+        "limits": {"t_min": scene.limits.t_min, "t_max": scene.limits.t_max},
+        "strategy": scene.strategy,
+        "objects": objects,
+        "triangles": scene.triangles,
+        "landmarks": landmarks,
+        "sites": sites,
+        "regions": [
+            {"name": r.name, "centre": list(r.centre), "radius": r.radius, "factor": r.factor}
+            for r in scene.regions
+        ],
+        "start": scene.start.tolist(),
+        "contact_force_n": args.force,
+    }
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"scene      {args.scene}: {scene.title}")
+    print(
+        f"device     Lx = {scene.geometry.lx:g} m, Lz = {scene.geometry.lz:g} m; tensions "
+        f"{scene.limits.t_min:g}..{scene.limits.t_max:.3f} N; strategy {scene.strategy}"
+    )
+    for entry in objects:
+        share = entry.get("contact_feasible_share")
+        note = (
+            ""
+            if share is None
+            else (
+                f", a {args.force:g} N push along the normal is renderable on "
+                f"{100 * share:.1f}% of its vertices"
+            )
+        )
+        print(f"object     {entry['name']} ({entry['type']}, {entry['triangles']} triangles){note}")
+    print(f"triangles  {scene.triangles}")
+    if landmarks:
+        print("landmarks  " + " ".join(landmarks) + f"; {len(sites)} candidate sites")
+    for r in scene.regions:
+        print(f"region     {r.name}: radius {r.radius:g} m, stiffness x{r.factor:g}")
+    print("start      (" + ", ".join(f"{c:.4f}" for c in scene.start) + ") m")
+    return 0
+
+
+def _simulate_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="run the haptic pipeline offline along a fingertip trajectory",
+        description="Render contact forces and map them into the tension limits along a "
+        "trajectory CSV (header t,x,y,z in s and m), as fast as possible.",
+    )
+    p.add_argument("--scene", required=True, help="scene file (.toml)")
+    p.add_argument("--trajectory", required=True, help="input CSV with header t,x,y,z")
+    p.add_argument("--out", required=True, help="output CSV")
+    p.set_defaults(run=_simulate)
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from tchi_web.haptics.scene import HapticPipeline, load_scene
+    from tchi_web.haptics.trajectory import SIMULATE_COLUMNS, read_trajectory, step_row
+
+    scene = load_scene(args.scene)
+    samples = read_trajectory(args.trajectory)
+    pipeline = HapticPipeline(scene)
+    pipeline.reset(samples[0][2])
+    rows = []
+    for line, t, position in samples:
+        try:
+            rows.append(step_row(pipeline.step(t, position)))
+        except ValueError as exc:
+            raise ValueError(f"{args.trajectory}: line {line}: {exc}") from None
+    with open(args.out, "w", newline="") as out:
+        writer = csv.writer(out)
+        writer.writerow(SIMULATE_COLUMNS)
+        writer.writerows(rows)
+    contact = sum(1 for r in rows if r[-4] == 1)
+    print(f"{len(rows)} steps -> {args.out} ({contact} in contact)")
+    return 0
+
+
+_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _solve_parser,
+    _inspect_parser,
+    _simulate_parser,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -19,7 +19,7 @@ from tchi_web.core.model import (
     statics_jacobian,
     velocity_jacobian,
 )
-from tchi_web.core.workspace import WorkspaceMap, evaluate_workspace, grid_points
+from tchi_web.core.workspace import WorkspaceMap, evaluate_workspace, feasible_forces, grid_points
 
 __all__ = [
     "FORCE_LIMIT_N",
@@ -39,6 +39,7 @@ __all__ = [
     "cable_tensions",
     "check_force",
     "evaluate_workspace",
+    "feasible_forces",
     "forward_kinematics",
     "grid_points",
     "inverse_kinematics",

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tchi_web.core.model import SINGULAR_TOLERANCE_M, Geometry, TensionLimits
+from tchi_web.core.model import SINGULAR_TOLERANCE_M, Geometry, TensionLimits, statics_jacobian
 
-__all__ = ["WorkspaceMap", "evaluate_workspace", "grid_points"]
+__all__ = ["WorkspaceMap", "evaluate_workspace", "feasible_forces", "grid_points"]
 
 
 @dataclass(frozen=True)
@@ -136,3 +136,22 @@ def _condition(
     lam_mid = 1.0 + 2.0 * r * np.cos(phi - 2.0 * np.pi / 3.0)
     with np.errstate(divide="ignore"):
         return lam_max * np.sqrt(lam_mid) / abs_det
+
+
+def feasible_forces(
+    geometry: Geometry, points: np.ndarray, forces: np.ndarray, limits: TensionLimits
+) -> np.ndarray:
+    """Per point, can the force given for it be rendered within the limits? (N,) bool.
+
+    Args:
+        points: (N, 3) fingertip positions, m, off the base plane.
+        forces: (N, 3) forces, N, one per point (e.g. a contact force along a surface normal).
+    """
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    f = np.asarray(forces, dtype=float).reshape(-1, 3)
+    if p.shape != f.shape:
+        raise ValueError(f"points {p.shape} and forces {f.shape} must have the same shape")
+    ok = np.abs(p[:, 1]) >= SINGULAR_TOLERANCE_M
+    safe = np.where(ok[:, None], p, (0.0, 1.0, 0.0))
+    t = np.linalg.solve(statics_jacobian(geometry, safe), f[..., None])[..., 0]
+    return ok & np.all((t >= limits.t_min) & (t <= limits.t_max), axis=1)

@@ -1,0 +1,333 @@
+"""The bundled anatomy: a human back (skin) and the spine beneath it, generated from parameters.
+
+The back is a smooth skin surface over the thoracic and lumbar region with paraspinal muscle
+bulges either side of the spinous groove, scapulae, thoracic kyphosis and lumbar lordosis; the
+spine has C7, T1-T12 and L1-L5, each with a body, a lamina, two transverse processes and a
+spinous process whose tip lies 5-15 mm under the skin. C7 to L5 is 0.46 m by default.
+
+Body frame: ``s`` runs down the spine from C7 (s = 0) to L5, ``w`` across (w > 0 is the
+patient's left), and depth points into the body. In the device frame the depth axis is +y, so
+the skin faces the base (outward normal about -y), and the spine runs parallel to the base
+edge B1B3, the back centred on the incentre of triangle B1B2B3 and wholly inside its projection.
+
+``python -m tchi_web.haptics.anatomy [--out assets]`` regenerates the committed files:
+``back_skin.ply``, ``spine.ply``, ``back_tissue.npy`` and
+``back.json`` (landmarks, candidate sites, parameters). ``back_tissue.npy`` holds, per skin vertex, the
+distance to the nearest bone (m): the soft tissue the finger compresses before it meets bone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+__all__ = ["LEVELS", "Anatomy", "BackParameters", "generate_back", "load_back", "write_back"]
+
+LEVELS = ("C7", *(f"T{i}" for i in range(1, 13)), *(f"L{i}" for i in range(1, 6)))
+ASSETS = Path(__file__).resolve().parents[2] / "assets"
+CANDIDATE_LEVELS = ("T2", "T4", "T6", "T8", "T10", "T12")
+
+
+@dataclass(frozen=True, kw_only=True)
+class BackParameters:
+    """Parameters of the generated back (metres).
+
+    Attributes:
+        spine_length: C7 to L5 along the spine.
+        skin_above: skin above C7; skin_below: skin below L5.
+        width: skin patch width at the shoulders and hips; waist: width at the waist, as a
+            fraction of ``width``.
+        skin_depth: y of the skin's reference plane in the device frame.
+        grid_step: skin mesh spacing.
+        tip_depth_thoracic, tip_depth_lumbar: spinous process tips under the skin.
+        kyphosis, lordosis: outward bulge of the thoracic curve and inward lumbar hollow.
+        paraspinal: height of the paraspinal muscle bulges; paraspinal_offset: their distance
+            from the midline.
+        max_tissue_depth: cap on the tissue depth where no bone is near.
+        lx, lz: the device base the back is placed in, centred on the incentre of B1B2B3. A
+            back (0.53 x 0.31 m) barely fits the paper's 0.8 x 0.9 m base, so every tilt of the
+            skin towards an edge would be unrenderable; a 1.2 x 1.2 m base leaves it clear.
+    """
+
+    spine_length: float = 0.46
+    skin_above: float = 0.03
+    skin_below: float = 0.04
+    width: float = 0.31
+    waist: float = 0.86
+    skin_depth: float = 0.285
+    grid_step: float = 0.0025
+    tip_depth_thoracic: float = 0.007
+    tip_depth_lumbar: float = 0.009
+    kyphosis: float = 0.025
+    lordosis: float = 0.018
+    paraspinal: float = 0.011
+    paraspinal_offset: float = 0.042
+    max_tissue_depth: float = 0.04
+    lx: float = 1.2
+    lz: float = 1.2
+
+
+@dataclass
+class Anatomy:
+    """The generated or loaded back.
+
+    Attributes:
+        skin: the skin surface (outward normals toward the base), device frame, m.
+        spine: the vertebrae, device frame, m.
+        tissue_depth: (V,) distance from each skin vertex to the nearest bone, m (capped at
+            ``max_tissue_depth``).
+        landmarks: label -> {"bone", "skin", "normal"}: spinous process tip, the skin point above
+            it and the outward unit skin normal there (lists of 3 floats, m).
+        sites: the 12 paraspinal candidate sites, name (e.g. "T6 left") -> {"skin", "normal"}.
+        parameters: what generated it.
+    """
+
+    skin: trimesh.Trimesh
+    spine: trimesh.Trimesh
+    tissue_depth: np.ndarray
+    landmarks: dict[str, dict[str, list[float]]]
+    sites: dict[str, dict[str, list[float]]]
+    parameters: BackParameters
+
+
+class _Frame:
+    """Body frame (s, w, depth) -> device frame."""
+
+    def __init__(self, p: BackParameters):
+        b1 = np.array([-p.lx, 0.0, 0.0])
+        b3 = np.array([0.0, 0.0, -p.lz])
+        e_s = (b3 - b1) / np.linalg.norm(b3 - b1)  # head towards B1, down the spine to B3
+        e_in = np.array([-e_s[2], 0.0, e_s[0]])  # in the XZ plane, towards B2
+        if np.dot(e_in, -(b1 + b3) / 2) < 0:
+            e_in = -e_in
+        # Centre the patch on the incentre of B1B2B3, the point farthest from its edges.
+        hyp = math.hypot(p.lx, p.lz)
+        r = (p.lx + p.lz - hyp) / 2
+        s_centre = (p.spine_length + p.skin_below - p.skin_above) / 2
+        self.origin = np.array([-r, 0.0, -r]) - s_centre * e_s
+        self.origin[1] = p.skin_depth
+        self.e_s, self.e_w, self.e_d = e_s, e_in, np.array([0.0, 1.0, 0.0])
+
+    def to_device(self, s, w, depth) -> np.ndarray:
+        s, w, depth = np.broadcast_arrays(np.asarray(s, float), np.asarray(w, float),
+                                          np.asarray(depth, float))  # fmt: skip
+        return (self.origin + s[..., None] * self.e_s + w[..., None] * self.e_w
+                + depth[..., None] * self.e_d)  # fmt: skip
+
+
+def _gauss(x, centre, width):
+    return np.exp(-(((np.asarray(x) - centre) / width) ** 2))
+
+
+def _level_positions(p: BackParameters) -> np.ndarray:
+    """s of each vertebra: intervals grow from the thoracic to the lumbar spine."""
+    intervals = np.concatenate([[1.0], np.linspace(1.0, 1.2, 11), [1.3], np.full(4, 1.4)])
+    return np.concatenate([[0.0], np.cumsum(intervals)]) * p.spine_length / intervals.sum()
+
+
+def _skin_bulge(p: BackParameters, s, w, levels: np.ndarray):
+    """Outward height of the skin above its reference plane, m (towards the base)."""
+    s, w = np.asarray(s, float), np.asarray(w, float)
+    L = p.spine_length
+    sagittal = p.kyphosis * _gauss(s, 0.36 * L, 0.3 * L) - p.lordosis * _gauss(s, 0.92 * L, 0.2 * L)
+    torso = -(w**2) / (2 * 0.22)
+    muscle_gain = 0.55 + 0.45 * _gauss(s, 0.75 * L, 0.35 * L)
+    paraspinal = p.paraspinal * muscle_gain * _gauss(np.abs(w), p.paraspinal_offset, 0.024)
+    scapulae = 0.009 * _gauss(np.abs(w), 0.095, 0.038) * _gauss(s, 0.16 * L, 0.12 * L)
+    groove = -0.003 * _gauss(w, 0.0, 0.014)
+    bumps = sum(0.0012 * _gauss(s, sk + 0.004, 0.007) for sk in levels) * _gauss(w, 0.0, 0.009)
+    return sagittal + torso + paraspinal + scapulae + groove + bumps
+
+
+def _skin_point(p, frame, s, w, levels):
+    return frame.to_device(s, w, -_skin_bulge(p, s, w, levels))
+
+
+def _skin_normal(p, frame, s, w, levels, h=1e-5):
+    ds = _skin_point(p, frame, s + h, w, levels) - _skin_point(p, frame, s - h, w, levels)
+    dw = _skin_point(p, frame, s, w + h, levels) - _skin_point(p, frame, s, w - h, levels)
+    n = np.cross(dw, ds)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return n if n[..., 1].mean() < 0 else -n  # outward: towards the base (-y)
+
+
+def _ellipsoid(centre, axes, radii, subdivisions):
+    """An icosphere scaled to ``radii`` along the columns of ``axes`` and moved to ``centre``."""
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    vertices = sphere.vertices * radii @ axes.T + centre
+    return trimesh.Trimesh(vertices, sphere.faces, process=False)
+
+
+def _vertebra(p, frame, s_k, index, tip_target_depth, skin_d):
+    """Meshes of one vertebra and the tip of its spinous process (device frame)."""
+    t = index / (len(LEVELS) - 1)  # 0 at C7, 1 at L5
+    lumbar = max(0.0, (index - 12) / 5)
+    tilt = math.radians(15 + 25 * math.sin(math.pi * min(1.0, t / 0.72)) * (1 - lumbar))
+    a = 0.017 + 0.005 * t  # half-length of the spinous process
+    b = 0.0052 + 0.0025 * t  # half-height
+    c = 0.0028 + 0.0012 * t  # half-thickness
+    e_s, e_w, e_d = frame.e_s, frame.e_w, frame.e_d
+    long_axis = math.cos(tilt) * e_d - math.sin(tilt) * e_s  # root deeper and higher than tip
+    up_axis = np.cross(e_w, long_axis)
+    axes = np.column_stack([long_axis, up_axis, e_w])
+    radii = np.array([a, b, c])
+    # Support point of the ellipsoid towards -e_d (the most superficial point).
+    m = axes @ np.diag(radii**2) @ axes.T
+    support = -m @ e_d / math.sqrt(e_d @ m @ e_d)
+    tip = frame.to_device(s_k, 0.0, skin_d + tip_target_depth)
+    centre = tip - support
+    parts = [_ellipsoid(centre, axes, radii, 3)]
+    root = centre + a * long_axis
+    root_s = float((root - frame.origin) @ e_s)
+    root_d = float((root - frame.origin) @ e_d)
+    lamina = frame.to_device(root_s, 0.0, root_d + 0.004)
+    parts.append(_ellipsoid(lamina, np.column_stack([e_s, e_w, e_d]),
+                            np.array([0.008 + 0.003 * t, 0.014 + 0.004 * t, 0.005]), 2))  # fmt: skip
+    span = 0.030 - 0.006 * math.sin(math.pi * t) + 0.008 * lumbar
+    for side in (-1.0, 1.0):
+        direction = side * e_w + 0.25 * e_d
+        direction /= np.linalg.norm(direction)
+        centre_tp = lamina + 0.5 * span * direction - 0.003 * e_s
+        third = np.cross(direction, e_s)
+        parts.append(_ellipsoid(centre_tp, np.column_stack([direction, e_s, third]),
+                                np.array([0.5 * span, 0.0045, 0.0045]), 3))  # fmt: skip
+    body_r = 0.013 + 0.010 * t
+    body = frame.to_device(root_s, 0.0, root_d + 0.012 + body_r)
+    parts.append(_ellipsoid(body, np.column_stack([e_s, e_w, e_d]),
+                            np.array([0.007 + 0.006 * t, body_r * 1.15, body_r]), 3))  # fmt: skip
+    return parts, tip
+
+
+def generate_back(parameters: BackParameters | None = None) -> Anatomy:
+    """Generate the back, spine, tissue depths and landmarks (deterministic)."""
+    p = parameters or BackParameters()
+    frame = _Frame(p)
+    levels = _level_positions(p)
+
+    s_axis = np.arange(-p.skin_above, p.spine_length + p.skin_below + 1e-9, p.grid_step)
+    w_axis = np.linspace(-p.width / 2, p.width / 2, round(p.width / p.grid_step) + 1)
+    S, W = np.meshgrid(s_axis, w_axis, indexing="ij")
+    W = W * (1.0 - (1.0 - p.waist) * _gauss(S, 0.8 * p.spine_length, 0.16 * p.spine_length))
+    vertices = _skin_point(p, frame, S, W, levels).reshape(-1, 3)
+    ns, nw = S.shape
+    idx = np.arange(ns * nw).reshape(ns, nw)
+    a, b = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
+    c, d = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    skin = trimesh.Trimesh(vertices, faces, process=False)
+    if skin.face_normals[:, 1].mean() > 0:  # outward is towards the base, -y
+        skin = trimesh.Trimesh(vertices, faces[:, ::-1], process=False)
+
+    parts, landmarks = [], {}
+    for k, label in enumerate(LEVELS):
+        lumbar = max(0.0, (k - 12) / 5)
+        depth = p.tip_depth_thoracic + (p.tip_depth_lumbar - p.tip_depth_thoracic) * lumbar
+        skin_d = -float(_skin_bulge(p, levels[k], 0.0, levels))
+        meshes, _ = _vertebra(p, frame, levels[k], k, depth, skin_d)
+        parts.extend(meshes)
+    spine = trimesh.util.concatenate(parts)
+
+    # Landmarks from the mesh itself: the most superficial vertex of each spinous process.
+    process_meshes = parts[0::5]
+    for k, (label, process) in enumerate(zip(LEVELS, process_meshes, strict=True)):
+        v = process.vertices
+        tip = v[np.argmin(v @ frame.e_d)]
+        rel = tip - frame.origin
+        s0, w0 = float(rel @ frame.e_s), float(rel @ frame.e_w)
+        # The skin point above the tip: closest point of the skin surface, by a local search.
+        ss, ww = np.meshgrid(np.linspace(s0 - 0.012, s0 + 0.012, 121),
+                             np.linspace(w0 - 0.006, w0 + 0.006, 61), indexing="ij")  # fmt: skip
+        pts = _skin_point(p, frame, ss, ww, levels)
+        i = np.unravel_index(np.argmin(np.linalg.norm(pts - tip, axis=-1)), ss.shape)
+        normal = _skin_normal(p, frame, ss[i], ww[i], levels)
+        landmarks[label] = {"bone": tip.tolist(), "skin": pts[i].tolist(),
+                            "normal": normal.tolist(), "s": float(levels[k])}  # fmt: skip
+    sites = {}
+    for label in CANDIDATE_LEVELS:
+        s_k = landmarks[label]["s"]
+        for side, sign in (("left", 1.0), ("right", -1.0)):
+            w_site = sign * p.paraspinal_offset * 0.75
+            sites[f"{label} {side}"] = {
+                "skin": _skin_point(p, frame, s_k, w_site, levels).tolist(),
+                "normal": _skin_normal(p, frame, s_k, w_site, levels).tolist(),
+            }
+
+    tissue = _bone_distance(skin.vertices, spine.vertices, p.max_tissue_depth)
+    return Anatomy(skin, spine, tissue, landmarks, sites, p)
+
+
+def _bone_distance(points: np.ndarray, bone: np.ndarray, cap: float) -> np.ndarray:
+    """Distance (m) from each point to the nearest bone vertex, at most ``cap``.
+
+    Unlike the depth along the skin normal, this distance changes by at most 1 mm per mm along
+    the skin, so the tissue force built on it stays continuous beside a spinous process.
+    """
+    out = np.full(len(points), float(cap))
+    cell = cap
+    keys = np.floor(bone / cell).astype(np.int64)
+    order = np.lexsort(keys.T[::-1])
+    keys, bone = keys[order], bone[order]
+    buckets: dict[tuple[int, ...], np.ndarray] = {}
+    bounds = np.flatnonzero(np.any(np.diff(keys, axis=0) != 0, axis=1)) + 1
+    for chunk, key in zip(np.split(bone, bounds), keys[np.concatenate([[0], bounds])],
+                          strict=True):  # fmt: skip
+        buckets[tuple(key.tolist())] = chunk
+    point_keys = np.floor(points / cell).astype(np.int64)
+    for key in {tuple(k) for k in point_keys.tolist()}:
+        near = [buckets[(key[0] + i, key[1] + j, key[2] + k)]
+                for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                if (key[0] + i, key[1] + j, key[2] + k) in buckets]  # fmt: skip
+        if not near:
+            continue
+        candidates = np.concatenate(near)
+        sel = np.flatnonzero(np.all(point_keys == key, axis=1))
+        for part in np.array_split(sel, max(1, len(sel) // 256)):
+            d = np.linalg.norm(points[part, None, :] - candidates[None, :, :], axis=2).min(axis=1)
+            out[part] = np.minimum(d, cap)
+    return out
+
+
+def write_back(anatomy: Anatomy, out: Path = ASSETS) -> None:
+    """Write the anatomy's four asset files into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    anatomy.skin.export(out / "back_skin.ply")
+    anatomy.spine.export(out / "spine.ply")
+    np.save(out / "back_tissue.npy", anatomy.tissue_depth.astype(np.float32))
+    meta = {
+        "description": "Generated by tchi_web.haptics.anatomy; device frame, metres.",
+        "levels": list(LEVELS),
+        "landmarks": anatomy.landmarks,
+        "sites": anatomy.sites,
+        "parameters": asdict(anatomy.parameters),
+    }
+    (out / "back.json").write_text(json.dumps(meta, indent=1) + "\n")
+
+
+def load_back(directory: Path = ASSETS) -> Anatomy:
+    """Load the committed anatomy from ``directory`` (no generation step)."""
+    meta = json.loads((directory / "back.json").read_text())
+    skin = trimesh.load(directory / "back_skin.ply", process=False)
+    spine = trimesh.load(directory / "spine.ply", process=False)
+    tissue = np.load(directory / "back_tissue.npy").astype(np.float64)
+    return Anatomy(skin, spine, tissue, meta["landmarks"], meta["sites"],
+                   BackParameters(**meta["parameters"]))  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="Regenerate the bundled back and spine.")
+    parser.add_argument("--out", type=Path, default=ASSETS, help="output folder (assets/)")
+    args = parser.parse_args()
+    anatomy = generate_back()
+    write_back(anatomy, args.out)
+    print(f"skin {len(anatomy.skin.faces)} triangles, spine {len(anatomy.spine.faces)} triangles "
+          f"-> {args.out}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

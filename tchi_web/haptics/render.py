@@ -1,0 +1,457 @@
+"""Haptic rendering: a virtual proxy (god-object) on triangle meshes, tissue, planes and corners.
+
+`ProxyMesh` is the god-object of Zilles & Salisbury (1995) with the force shading of Ruspini et
+al. (1997): the proxy follows the device point through free space, stops on the first face its
+path enters, and is then held on the surface, constrained by up to three face planes at once,
+as close to the device point as those planes allow. Because the proxy never crosses a face, a
+thin part (a spinous process, a sheet) cannot be popped through however far the finger pushes.
+The force is a spring from the device point to the proxy along the (shaded) normal, plus a
+tangential spring limited by a Coulomb friction cone (static and dynamic), plus normal damping.
+
+`Tissue` makes the normal force layered: soft and nonlinear near the skin, stiffening as the
+remaining soft tissue over the bone thins, and bone-hard at the bone. `PlaneWall` and `Corner`
+are the paper's virtual wall and corner with a polynomial force ramp up to a maximum force.
+
+Every object's ``step(x, v)`` takes the device point x (m) and its velocity v (m/s) as floats and
+returns a `Contact`; all of it runs on Python floats, for a servo loop at 1-10 kHz.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tchi_web.haptics.mesh import MeshIndex
+
+__all__ = [
+    "Contact",
+    "Corner",
+    "Friction",
+    "PlaneWall",
+    "ProxyMesh",
+    "Ramp",
+    "Region",
+    "Tissue",
+]
+
+Vec = tuple[float, float, float]
+_EPS = 1e-12
+_LIFT = 1e-7
+"""The proxy is kept this far (m) outside its faces, so a path never starts on a vertex."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Friction:
+    """Coulomb friction at the proxy: ``static`` >= ``dynamic`` >= 0 (dimensionless)."""
+
+    static: float = 0.0
+    dynamic: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.dynamic <= self.static) or not math.isfinite(self.static):
+            raise ValueError(
+                f"friction needs 0 <= dynamic <= static, got static={self.static}, "
+                f"dynamic={self.dynamic}"
+            )
+
+
+@dataclass(frozen=True, kw_only=True)
+class Ramp:
+    """The paper's force ramp: F(d) = min(max_force, sum_i coefficients[i] d^(i+1)), N.
+
+    ``coefficients`` are in N/m, N/m², N/m³...; d is the penetration depth, m.
+    """
+
+    coefficients: tuple[float, ...] = (300.0, 0.0, 2.0e6)
+    max_force: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not self.coefficients or any(not math.isfinite(c) or c < 0 for c in self.coefficients):
+            raise ValueError(f"ramp coefficients must be finite and >= 0, got {self.coefficients}")
+        if not (math.isfinite(self.max_force) and self.max_force > 0):
+            raise ValueError(f"ramp max_force must be > 0 N, got {self.max_force}")
+
+    def __call__(self, depth: float) -> float:
+        """Force magnitude, N, at penetration ``depth`` (m, >= 0)."""
+        force, power = 0.0, depth
+        for c in self.coefficients:
+            force += c * power
+            power *= depth
+        return min(force, self.max_force)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Tissue:
+    """Layered soft tissue over bone (normal force against penetration depth).
+
+    F(d, h) = c·k_skin·d·(1 + nonlinearity·d / max(h - d, bone_margin))
+              + k_bone·max(0, d - (h - bone_margin)),
+    with d the depth under the skin (m), h the bone depth under the skin there (m) and c the
+    local compliance factor (1 normally, see `Region`). The first term is soft near the skin and
+    stiffens as the tissue left over the bone thins; the second is the bone. F is continuous and
+    increasing in d, and continuous in h.
+
+    Attributes:
+        skin_stiffness: k_skin, N/m.
+        nonlinearity: dimensionless gain of the thinning term.
+        bone_stiffness: k_bone, N/m.
+        bone_margin: tissue thickness at which bone takes over, m.
+        skin_layer: depth reported as "skin" before "tissue", m.
+    """
+
+    skin_stiffness: float = 125.0
+    nonlinearity: float = 2.0
+    bone_stiffness: float = 3000.0
+    bone_margin: float = 0.001
+    skin_layer: float = 0.002
+
+    def __post_init__(self) -> None:
+        for name in ("skin_stiffness", "nonlinearity", "bone_stiffness", "bone_margin",
+                     "skin_layer"):  # fmt: skip
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0 or (name == "bone_margin" and value == 0):
+                raise ValueError(f"tissue {name} must be a finite number > 0, got {value}")
+
+    def force(self, depth: float, bone_depth: float, factor: float) -> tuple[float, str]:
+        """Normal force (N) and layer name at ``depth`` (m) with bone at ``bone_depth`` (m)."""
+        onset = bone_depth - self.bone_margin
+        remaining = max(bone_depth - depth, self.bone_margin)
+        soft = factor * self.skin_stiffness * depth * (1.0 + self.nonlinearity * depth / remaining)
+        if depth > onset:
+            return soft + self.bone_stiffness * (depth - onset), "bone"
+        return soft, "skin" if depth < self.skin_layer else "tissue"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Region:
+    """A region of abnormal compliance on the skin: tissue stiffness × ``factor`` at its centre.
+
+    The factor blends smoothly (raised cosine) to 1 at ``radius`` (m) from ``centre`` (m), so the
+    force stays continuous across the edge.
+    """
+
+    centre: Vec
+    radius: float
+    factor: float
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.radius) and self.radius > 0):
+            raise ValueError(f"region radius must be > 0 m, got {self.radius}")
+        if not (math.isfinite(self.factor) and self.factor > 0):
+            raise ValueError(f"region factor must be > 0, got {self.factor}")
+
+    def weight(self, q: Sequence[float]) -> float:
+        """1 at the centre, 0 beyond the radius."""
+        c = self.centre
+        d = math.sqrt((q[0] - c[0]) ** 2 + (q[1] - c[1]) ** 2 + (q[2] - c[2]) ** 2) / self.radius
+        return 0.0 if d >= 1.0 else 0.5 * (1.0 + math.cos(math.pi * d))
+
+
+@dataclass(slots=True)
+class Contact:
+    """One object's answer for one servo step.
+
+    Attributes:
+        force: desired force on the fingertip, N (3 floats).
+        proxy: the proxy position, m (the device point itself when free).
+        in_contact: the device point is inside the object.
+        depth: penetration depth, m (0 when free).
+        layer: what is touched ("skin", "tissue", "bone", "surface", "" when free).
+        face: the mesh face under the proxy, -1 for none or non-mesh objects.
+    """
+
+    force: Vec
+    proxy: Vec
+    in_contact: bool
+    depth: float = 0.0
+    layer: str = ""
+    face: int = -1
+
+
+def _free(x: Vec) -> Contact:
+    return Contact((0.0, 0.0, 0.0), x, False)
+
+
+def _project_half_spaces(x: Vec, planes: list[tuple[Vec, float]]) -> Vec:
+    """Closest point to x in the intersection of the half-spaces n·q >= o (up to three).
+
+    Enumerates the active subsets (the projection is unique: the set is convex).
+    """
+    best, best_d2 = None, math.inf
+    k = len(planes)
+    for mask in range(1, 1 << k):
+        active = [planes[i] for i in range(k) if mask >> i & 1]
+        q = _project_equalities(x, active)
+        if q is None:
+            continue
+        if all(n[0] * q[0] + n[1] * q[1] + n[2] * q[2] >= o - 1e-9 for n, o in planes):
+            d2 = (q[0] - x[0]) ** 2 + (q[1] - x[1]) ** 2 + (q[2] - x[2]) ** 2
+            if d2 < best_d2:
+                best, best_d2 = q, d2
+    return best if best is not None else x
+
+
+def _project_equalities(x: Vec, planes: list[tuple[Vec, float]]) -> Vec | None:
+    """Closest point to x on the intersection of the planes n·q = o (1 to 3 planes)."""
+    r = [o - (n[0] * x[0] + n[1] * x[1] + n[2] * x[2]) for n, o in planes]
+    ns = [n for n, _ in planes]
+    if len(planes) == 1:
+        (n,) = ns
+        return x[0] + r[0] * n[0], x[1] + r[0] * n[1], x[2] + r[0] * n[2]
+    if len(planes) == 2:
+        n1, n2 = ns
+        c = n1[0] * n2[0] + n1[1] * n2[1] + n1[2] * n2[2]
+        det = 1.0 - c * c
+        if det < 1e-10:
+            return None
+        a1 = (r[0] - c * r[1]) / det
+        a2 = (r[1] - c * r[0]) / det
+        return tuple(x[i] + a1 * n1[i] + a2 * n2[i] for i in range(3))  # type: ignore[return-value]
+    m = np.array(ns)
+    if abs(np.linalg.det(m)) < 1e-9:
+        return None
+    return tuple(np.linalg.solve(m, [o for _, o in planes]).tolist())  # type: ignore[return-value]
+
+
+class ProxyMesh:
+    """God-object rendering of a triangle mesh (see the module docstring).
+
+    Args:
+        name: object name, reported in contacts.
+        index: the mesh, outward normals.
+        stiffness: spring between device point and proxy, N/m (normal force of a rigid mesh
+            and the tangential friction spring of every mesh).
+        damping: normal damping in contact, N·s/m.
+        friction: Coulomb friction.
+        shading: interpolate vertex normals for the force direction (smooth facets).
+        max_force: cap on the normal force, N.
+        tissue, bone_depth, regions: layered tissue: the normal force comes from ``tissue``
+            with the per-vertex bone depth (V,) (m) interpolated under the proxy, and
+            compliance regions scaling the tissue stiffness.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        index: MeshIndex,
+        *,
+        stiffness: float = 800.0,
+        damping: float = 0.0,
+        friction: Friction | None = None,
+        shading: bool = True,
+        max_force: float = 25.0,
+        tissue: Tissue | None = None,
+        bone_depth: np.ndarray | None = None,
+        regions: Sequence[Region] = (),
+    ):
+        self.name = name
+        self.index = index
+        self.stiffness = float(stiffness)
+        self.damping = float(damping)
+        self.friction = friction or Friction()
+        self.shading = shading
+        self.max_force = float(max_force)
+        self.tissue = tissue
+        self.bone_depth = None if bone_depth is None else np.asarray(bone_depth, float).tolist()
+        if tissue is not None and self.bone_depth is None:
+            raise ValueError(f"{name}: tissue rendering needs the bone depth of every vertex")
+        self.regions = tuple(regions)
+        self.proxy: Vec = (math.nan, math.nan, math.nan)
+        self.faces: list[int] = []
+        self.stuck = False
+
+    def reset(self, x: Sequence[float]) -> None:
+        """Put the proxy at x (m), out of contact (the start of a session)."""
+        self.proxy = (float(x[0]), float(x[1]), float(x[2]))
+        self.faces = []
+        self.stuck = False
+
+    def _planes(self, faces: list[int]) -> list[tuple[Vec, float]]:
+        fd = self.index.face_data
+        return [((fd[f][0], fd[f][1], fd[f][2]), fd[f][3]) for f in faces]
+
+    def _constrain(self, x: Vec) -> tuple[Vec, list[int]]:
+        """Move the proxy towards x, stopping on the faces its path meets (the god-object).
+
+        Every tick starts unconstrained; each face the path enters adds its plane, and the goal
+        becomes the point nearest x on the planes so far (a plane, then a line); a third face
+        holds the proxy where it is. Returns the goal (on the planes) and their faces.
+        """
+        current, target = self.proxy, x
+        faces: list[int] = []
+        for _ in range(3):
+            hit = self.index.first_hit(current, target, faces)
+            if hit is None:
+                return target, faces
+            s, face = hit
+            current = tuple(current[i] + s * (target[i] - current[i]) for i in range(3))
+            faces.append(face)
+            if len(faces) == 3:
+                break
+            goal = _project_equalities(x, self._planes(faces))
+            if goal is None:  # parallel planes: nowhere to slide
+                break
+            target = goal
+        return current, faces
+
+    def _fast(self, x: Vec) -> tuple[Vec, list[int]] | None:
+        """The goal when it stays on last tick's faces (one face, or two sharing an edge).
+
+        Moving within those closed triangles crosses no other face of a manifold mesh, so no
+        grid query is needed: most ticks of palpation take this path.
+        """
+        faces = self.faces
+        if not faces or len(faces) > 2:
+            return None
+        fd = self.index.face_data
+        planes = self._planes(faces)
+        if any(n[0] * x[0] + n[1] * x[1] + n[2] * x[2] >= o for n, o in planes):
+            return None  # not below every plane: the constraint set may change
+        g = _project_equalities(x, planes)
+        if g is None:
+            return None
+        margin = 1e-9 if len(faces) == 1 else -1e-9
+        for f in faces:
+            d = fd[f]
+            u = d[4] * g[0] + d[5] * g[1] + d[6] * g[2] - d[7]
+            w = d[8] * g[0] + d[9] * g[1] + d[10] * g[2] - d[11]
+            if u < margin or w < margin or u + w > 1.0 - margin:
+                return None
+        return g, faces
+
+    def step(self, x: Vec, v: Vec = (0.0, 0.0, 0.0)) -> Contact:
+        """Advance the proxy to the device point x (m) with velocity v (m/s)."""
+        if self.proxy[0] != self.proxy[0]:  # NaN: first step
+            self.reset(x)
+        fast = self._fast(x)
+        goal, faces = fast if fast is not None else self._constrain(x)
+        dx, dy, dz = goal[0] - x[0], goal[1] - x[1], goal[2] - x[2]
+        depth = math.sqrt(dx * dx + dy * dy + dz * dz)
+        self.faces = faces
+        if not faces or depth < _EPS:
+            self.proxy, self.stuck = goal, False
+            return _free(x) if not faces else Contact((0.0, 0.0, 0.0), goal, False, face=faces[-1])
+        face = faces[-1]
+        n = (dx / depth, dy / depth, dz / depth)
+        w0, w1, w2 = self.index.barycentric(face, goal)
+        w0, w1, w2 = max(w0, 0.0), max(w1, 0.0), max(w2, 0.0)
+        total = w0 + w1 + w2 or 1.0
+        weights = (w0 / total, w1 / total, w2 / total)
+        ns = self.index.shaded_normal(face, weights) if self.shading else n
+        normal_force, layer = self._normal_force(depth, face, weights, goal)
+        proxy = goal
+        if len(faces) == 1 and self.friction.static > 0.0:
+            proxy = self._friction(goal, n, normal_force)
+        else:
+            self.stuck = False
+        vn = v[0] * n[0] + v[1] * n[1] + v[2] * n[2]
+        magnitude = max(normal_force - self.damping * vn, 0.0)
+        k = self.stiffness
+        tx, ty, tz = proxy[0] - goal[0], proxy[1] - goal[1], proxy[2] - goal[2]
+        force = (magnitude * ns[0] + k * tx, magnitude * ns[1] + k * ty, magnitude * ns[2] + k * tz)
+        self.proxy = (proxy[0] + _LIFT * n[0], proxy[1] + _LIFT * n[1], proxy[2] + _LIFT * n[2])
+        return Contact(force, proxy, True, depth, layer, face)
+
+    def _normal_force(self, depth, face, weights, goal) -> tuple[float, str]:
+        if self.tissue is None:
+            return min(self.stiffness * depth, self.max_force), "surface"
+        i0, i1, i2 = self.index.face_vertices(face)
+        bd = self.bone_depth
+        h = weights[0] * bd[i0] + weights[1] * bd[i1] + weights[2] * bd[i2]
+        factor = 1.0
+        for region in self.regions:
+            weight = region.weight(goal)
+            if weight > 0.0:
+                factor *= 1.0 + (region.factor - 1.0) * weight
+        force, layer = self.tissue.force(depth, h, factor)
+        return min(force, self.max_force), layer
+
+    def _friction(self, goal: Vec, n: Vec, normal_force: float) -> Vec:
+        """Stick inside the static friction cone, slide on the dynamic cone's edge."""
+        p = self.proxy
+        off = (p[0] - goal[0]) * n[0] + (p[1] - goal[1]) * n[1] + (p[2] - goal[2]) * n[2]
+        ps = (p[0] - off * n[0], p[1] - off * n[1], p[2] - off * n[2])  # old proxy on the plane
+        tx, ty, tz = ps[0] - goal[0], ps[1] - goal[1], ps[2] - goal[2]
+        stretch = math.sqrt(tx * tx + ty * ty + tz * tz)
+        k = self.stiffness
+        if self.stuck and k * stretch <= self.friction.static * normal_force:
+            return ps
+        reach = self.friction.dynamic * normal_force / k
+        if stretch <= reach:
+            self.stuck = True
+            return ps
+        self.stuck = False
+        scale = reach / stretch
+        return goal[0] + scale * tx, goal[1] + scale * ty, goal[2] + scale * tz
+
+
+@dataclass(kw_only=True)
+class PlaneWall:
+    """An infinite plane wall: free space is where normal·(x - point) > 0.
+
+    Attributes:
+        name: object name.
+        point: a point on the wall, m. normal: unit normal towards free space.
+        ramp: force against depth (the paper's polynomial). damping: N·s/m.
+    """
+
+    name: str
+    point: Vec
+    normal: Vec
+    ramp: Ramp = field(default_factory=Ramp)
+    damping: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.normal = _unit(self.normal, f"{self.name} normal")
+        self.offset = sum(self.normal[i] * self.point[i] for i in range(3))
+
+    def reset(self, x: Sequence[float]) -> None:
+        """Planes keep no state."""
+
+    def step(self, x: Vec, v: Vec = (0.0, 0.0, 0.0)) -> Contact:
+        n = self.normal
+        depth = self.offset - (n[0] * x[0] + n[1] * x[1] + n[2] * x[2])
+        if depth <= 0.0:
+            return _free(x)
+        vn = v[0] * n[0] + v[1] * n[1] + v[2] * n[2]
+        magnitude = max(self.ramp(depth) - self.damping * vn, 0.0)
+        proxy = (x[0] + depth * n[0], x[1] + depth * n[1], x[2] + depth * n[2])
+        return Contact((magnitude * n[0], magnitude * n[1], magnitude * n[2]), proxy, True, depth,
+                       "surface")  # fmt: skip
+
+
+@dataclass(kw_only=True)
+class Corner:
+    """A concave corner of two plane walls; free space is in front of both.
+
+    Each wall pushes with its own ramp of its own depth, so along either wall alone the force is
+    that wall's, and in the corner the two add; the proxy is the nearest point in free space.
+    """
+
+    name: str
+    walls: tuple[PlaneWall, PlaneWall]
+
+    def reset(self, x: Sequence[float]) -> None:
+        """Corners keep no state."""
+
+    def step(self, x: Vec, v: Vec = (0.0, 0.0, 0.0)) -> Contact:
+        parts = [wall.step(x, v) for wall in self.walls]
+        touching = [c for c in parts if c.in_contact]
+        if not touching:
+            return _free(x)
+        force = tuple(sum(c.force[i] for c in parts) for i in range(3))
+        planes = [(w.normal, w.offset) for w in self.walls]
+        proxy = _project_half_spaces(x, planes)
+        depth = math.sqrt(sum((proxy[i] - x[i]) ** 2 for i in range(3)))
+        return Contact(force, proxy, True, depth, "surface")  # type: ignore[arg-type]
+
+
+def _unit(v: Sequence[float], name: str) -> Vec:
+    norm = math.sqrt(sum(float(c) ** 2 for c in v))
+    if len(v) != 3 or not math.isfinite(norm) or norm == 0.0:
+        raise ValueError(f"{name} must be a finite non-zero 3-vector, got {list(v)}")
+    return float(v[0]) / norm, float(v[1]) / norm, float(v[2]) / norm
