@@ -1,5 +1,6 @@
 """Haptic rendering: the proxy on meshes, tissue, friction, shading, walls and corners."""
 
+import itertools
 import math
 
 import numpy as np
@@ -33,8 +34,7 @@ def press(pipeline, skin, normal, depths, approach=0.02, t0=0.0):
     n = int(approach / 1e-4)
     for k, d in enumerate(np.linspace(approach, 0.0, n + 1)):
         pipeline.step(t0 + k * 1e-3, skin + d * normal)
-    return [pipeline.step(t0 + (n + 1 + k) * 1e-3, skin - d * normal)
-            for k, d in enumerate(depths)]
+    return [pipeline.step(t0 + (n + 1 + k) * 1e-3, skin - d * normal) for k, d in enumerate(depths)]
 
 
 def frictionless(scene):
@@ -65,10 +65,12 @@ def test_no_pop_through_the_bare_spine_as_a_rigid_mesh(back_scene):
 
     The push goes along the bone's own normal at the tip: a penalty method on penetration
     depth would pop through to the far side within a few millimetres; the proxy must hold.
+    (Friction keeps it from sliding down the ridge, whose faces lean up to 22 degrees.)
     """
     spine = back_scene.anatomy.spine
     index = MeshIndex(spine.vertices, spine.faces)
-    renderer = ProxyMesh("spine", index, stiffness=500.0, max_force=100.0, shading=False)
+    renderer = ProxyMesh("spine", index, stiffness=500.0, max_force=100.0, shading=False,
+                         friction=Friction(static=0.5, dynamic=0.4))  # fmt: skip
     tip = np.array(back_scene.anatomy.landmarks["T8"]["bone"])
     normal = index.vertex_normals[np.argmin(np.linalg.norm(index.vertices - tip, axis=1))]
     renderer.reset(tuple(tip + 0.02 * normal))
@@ -117,7 +119,7 @@ def test_force_is_continuous_along_smooth_paths(back_scene):
     skin = [np.array(marks[k]["skin"]) for k in LEVELS]
     normal = np.array(marks["T8"]["normal"])
     path = []
-    for a, b in zip(skin[:-1], skin[1:], strict=True):
+    for a, b in itertools.pairwise(skin):
         n_steps = max(2, int(np.linalg.norm(b - a) / 0.00025))
         for s in np.linspace(0, 1, n_steps, endpoint=False):
             p = skin_point_between(index, a + s * (b - a), a + s * (b - a), normal)
@@ -233,7 +235,7 @@ def test_tensions_always_within_limits_along_random_paths(name):
     rng = np.random.default_rng(4)
     x = np.array(scene.start)
     pipeline.reset(x)
-    target = x + [0.0, 0.09, 0.0]
+    target = x + np.array([0.0, 0.09, 0.0])
     for i in range(3000):
         if i % 300 == 0:
             target = np.array(scene.start) + rng.uniform([-0.1, 0.0, -0.1], [0.1, 0.12, 0.1])
@@ -253,7 +255,11 @@ def test_proxy_matches_exact_closest_points(back_scene):
     renderer = scene.objects[0].renderer
     skin = scene.anatomy.skin
     rng = np.random.default_rng(0)
-    vertices = skin.vertices[rng.choice(len(skin.vertices), 60, replace=False)]
+    # Away from the open border of the skin patch, where a pressed proxy slides off the edge.
+    border = np.unique(skin.faces[np.any(np.array(renderer.index.neighbours) < 0, axis=1)])
+    far = np.min(np.linalg.norm(skin.vertices[:, None] - skin.vertices[border][None, ::7], axis=2),
+                 axis=1) > 0.01  # fmt: skip
+    vertices = skin.vertices[rng.choice(np.flatnonzero(far), 60, replace=False)]
     normals = renderer.index.vertex_normals[[np.argmin(np.linalg.norm(skin.vertices - v, axis=1))
                                              for v in vertices]]  # fmt: skip
     points = []

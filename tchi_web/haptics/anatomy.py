@@ -11,9 +11,9 @@ the skin faces the base (outward normal about -y), and the spine runs parallel t
 edge B1B3, the back centred on the incentre of triangle B1B2B3 and wholly inside its projection.
 
 ``python -m tchi_web.haptics.anatomy [--out assets]`` regenerates the committed files:
-``back_skin.ply``, ``spine.ply``, ``back_tissue.npy`` and
-``back.json`` (landmarks, candidate sites, parameters). ``back_tissue.npy`` holds, per skin vertex, the
-distance to the nearest bone (m): the soft tissue the finger compresses before it meets bone.
+``back_skin.ply``, ``spine.ply``, ``back_tissue.npy`` (per skin vertex, the distance to the
+nearest bone, m: the soft tissue the finger compresses before it meets bone) and ``back.json``
+(landmarks, candidate sites, parameters).
 """
 
 from __future__ import annotations
@@ -187,8 +187,8 @@ def _vertebra(p, frame, s_k, index, tip_target_depth, skin_d):
     root_s = float((root - frame.origin) @ e_s)
     root_d = float((root - frame.origin) @ e_d)
     lamina = frame.to_device(root_s, 0.0, root_d + 0.004)
-    parts.append(_ellipsoid(lamina, np.column_stack([e_s, e_w, e_d]),
-                            np.array([0.008 + 0.003 * t, 0.014 + 0.004 * t, 0.005]), 2))  # fmt: skip
+    lamina_radii = np.array([0.008 + 0.003 * t, 0.014 + 0.004 * t, 0.005])
+    parts.append(_ellipsoid(lamina, np.column_stack([e_s, e_w, e_d]), lamina_radii, 2))
     span = 0.030 - 0.006 * math.sin(math.pi * t) + 0.008 * lumbar
     for side in (-1.0, 1.0):
         direction = side * e_w + 0.25 * e_d
@@ -225,7 +225,7 @@ def generate_back(parameters: BackParameters | None = None) -> Anatomy:
         skin = trimesh.Trimesh(vertices, faces[:, ::-1], process=False)
 
     parts, landmarks = [], {}
-    for k, label in enumerate(LEVELS):
+    for k in range(len(LEVELS)):
         lumbar = max(0.0, (k - 12) / 5)
         depth = p.tip_depth_thoracic + (p.tip_depth_lumbar - p.tip_depth_thoracic) * lumbar
         skin_d = -float(_skin_bulge(p, levels[k], 0.0, levels))

@@ -94,7 +94,7 @@ class MeshIndex:
         vertices, faces: as given (float64, int64).
         normals: (F, 3) outward unit face normals.
         vertex_normals: (V, 3) area-weighted unit vertex normals, for force shading.
-        face_data: per face a list of 13 floats used by the renderer's fast path:
+        face_data: per face a list of 12 floats used by the renderer's fast path:
             normal (3), plane offset n·v0, dual vector d1 (3), d1·v0, dual vector d2 (3), d2·v0,
             so that for a point q in the plane the barycentric coordinates are
             u = d1·q - d1·v0 (weight of v1), v = d2·q - d2·v0 (weight of v2), w = 1 - u - v.
@@ -128,7 +128,7 @@ class MeshIndex:
             d2, np.einsum("ij,ij->i", d2, v0),
         ])  # fmt: skip
         packed[~good, 3] = math.inf  # degenerate faces can never be crossed
-        self._packed = packed
+        self._planes4 = np.column_stack([normals, -packed[:, 3]])  # n·q - o = [n, -o]·[q, 1]
         self.face_data: list[list[float]] = packed.tolist()
         vn = np.zeros_like(self.vertices)
         for k in range(3):
@@ -137,7 +137,84 @@ class MeshIndex:
         self.vertex_normals = np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
         self._vn_list: list[list[float]] = self.vertex_normals.tolist()
         self._face_list: list[list[int]] = self.faces.tolist()
+        self._build_adjacency()
         self._build_grid(tri, cell)
+
+    def _build_adjacency(self) -> None:
+        """``neighbours[f][k]``: the face across the edge of f opposite its vertex k (-1 at a
+        boundary); ``convex[f][k]``: that neighbour bends away below f's plane."""
+        faces = self.faces
+        n = len(faces)
+        edges = np.stack([faces[:, [1, 2]], faces[:, [2, 0]], faces[:, [0, 1]]], axis=1)
+        keys = np.sort(edges.reshape(-1, 2), axis=1)
+        order = np.lexsort((keys[:, 1], keys[:, 0]))
+        same = np.all(keys[order[1:]] == keys[order[:-1]], axis=1)
+        first, second = order[:-1][same], order[1:][same]
+        neighbours = np.full(3 * n, -1, dtype=np.int64)
+        neighbours[first] = second // 3
+        neighbours[second] = first // 3
+        neighbours = neighbours.reshape(n, 3)
+        # The vertex of the neighbour that is not on the shared edge, against f's plane.
+        convex = np.zeros((n, 3), dtype=bool)
+        for k in range(3):
+            nb = neighbours[:, k]
+            has = nb >= 0
+            f_ids = np.flatnonzero(has)
+            g = nb[has]
+            shared = np.sort(edges[f_ids, k], axis=1)
+            g_faces = faces[g]
+            off_edge = (g_faces != shared[:, :1]) & (g_faces != shared[:, 1:])
+            q = self.vertices[g_faces[np.arange(len(g)), np.argmax(off_edge, axis=1)]]
+            height = np.einsum("ij,ij->i", self.normals[f_ids], q - self.vertices[faces[f_ids, 0]])
+            convex[f_ids, k] = height <= 0.0
+        self.neighbours: list[list[int]] = neighbours.tolist()
+        self.convex: list[list[bool]] = convex.tolist()
+        order = np.argsort(faces.ravel(), kind="stable")
+        counts = np.bincount(faces.ravel(), minlength=len(self.vertices))
+        splits = np.split(order // 3, np.cumsum(counts)[:-1])
+        self.vertex_faces: list[list[int]] = [part.tolist() for part in splits]
+
+    def exit_edge(
+        self, face: int, a: tuple[float, ...], b: tuple[float, ...]
+    ) -> tuple[float, int] | None:
+        """Where the segment a -> b (in ``face``'s plane, a inside) leaves the triangle.
+
+        Returns ``(lam, k)``: the point a + lam (b - a) on the edge opposite vertex k, or None
+        when b is inside the triangle too.
+        """
+        wa = self.barycentric(face, a)
+        wb = self.barycentric(face, b)
+        best = None
+        for k in range(3):
+            if wb[k] < -1e-12:
+                drop = wa[k] - wb[k]
+                lam = max(wa[k], 0.0) / drop if drop > 0.0 else 0.0
+                if best is None or lam < best[0]:
+                    best = (lam, k)
+        return best
+
+    def closest_in_fan(self, vertex: int, x: tuple[float, float, float]):
+        """Nearest point to x (m) on the faces around ``vertex``: ``(point, face)``."""
+        best, best_d2 = None, math.inf
+        vl = self.vertices
+        for face in self.vertex_faces[vertex]:
+            a, b, c = (vl[i] for i in self._face_list[face])
+            q = _closest_on_triangle(np.asarray(x), a, b, c)
+            d2 = float(np.dot(q - x, q - x))
+            if d2 < best_d2:
+                best, best_d2 = (tuple(q.tolist()), face), d2
+        return best
+
+    def nearest_vertex(self, face: int, q: tuple[float, float, float]) -> int:
+        """The vertex of ``face`` nearest q."""
+        return min(self._face_list[face], key=lambda v: math.dist(self.vertices[v].tolist(), q))
+
+    def shared_edge(self, face: int, other: int) -> tuple[int, int]:
+        """The two vertex ids of the edge ``face`` and ``other`` share."""
+        a = self._face_list[face]
+        b = set(self._face_list[other])
+        i, j = (v for v in a if v in b)
+        return i, j
 
     def _build_grid(self, tri: np.ndarray, cell: float | None) -> None:
         lo = tri.min(axis=1)
@@ -175,9 +252,14 @@ class MeshIndex:
         self._empty = np.empty(0, dtype=np.int64)
         self._last_range: tuple[int, ...] | None = None
         self._last_ids = self._empty
+        self._last_planes = self._planes4[:0]
 
     def candidates(self, lo: tuple[float, ...], hi: tuple[float, ...]) -> np.ndarray:
-        """Ids of the faces in the grid cells overlapping the box [lo, hi] (m); may repeat."""
+        """Ids of faces in the grid cells overlapping the box [lo, hi] (m), possibly more.
+
+        The last answer is reused while it covers the box: the casts of one servo tick, and
+        of the next ticks, mostly fall in the same few cells.
+        """
         o, c = self.origin, self.cell
         i0 = math.floor((lo[0] - o[0]) / c)
         j0 = math.floor((lo[1] - o[1]) / c)
@@ -185,9 +267,11 @@ class MeshIndex:
         i1 = math.floor((hi[0] - o[0]) / c)
         j1 = math.floor((hi[1] - o[1]) / c)
         k1 = math.floor((hi[2] - o[2]) / c)
+        last = self._last_range
+        if last is not None and last[0] <= i0 and last[1] <= j0 and last[2] <= k0 and \
+                i1 <= last[3] and j1 <= last[4] and k1 <= last[5]:  # fmt: skip
+            return self._last_ids  # a superset of candidates is as good
         key = (i0, j0, k0, i1, j1, k1)
-        if key == self._last_range:
-            return self._last_ids
         grid = self._grid
         found = [
             grid[(i, j, k)]
@@ -198,6 +282,7 @@ class MeshIndex:
         ]
         ids = self._empty if not found else found[0] if len(found) == 1 else np.concatenate(found)
         self._last_range, self._last_ids = key, ids
+        self._last_planes = self._planes4[ids]
         return ids
 
     def first_hit(
@@ -216,22 +301,17 @@ class MeshIndex:
         ids = self.candidates(lo, hi)
         if len(ids) == 0:
             return None
-        data = self._packed[ids]
-        n = data[:, 0:3]
-        da = n @ a - data[:, 3]
-        db = n @ b - data[:, 3]
-        cross = np.flatnonzero((da >= -1e-12) & (db < 0.0))
+        heights = self._last_planes @ ((a[0], b[0]), (a[1], b[1]), (a[2], b[2]), (1.0, 1.0))
+        cross = np.flatnonzero((heights[:, 0] >= -1e-12) & (heights[:, 1] < 0.0))
         if len(cross) == 0:
             return None
         best: tuple[float, int] | None = None
         dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-        for index in cross.tolist():
-            drop = float(da[index] - db[index])
-            s = float(da[index]) / drop if drop > 0.0 else 0.0
-            if best is not None and s >= best[0]:
-                continue
-            face = int(ids[index])
-            if face in skip:
+        found = ids[cross].tolist()
+        for (ha, hb), face in zip(heights[cross].tolist(), found, strict=True):
+            drop = ha - hb
+            s = ha / drop if drop > 0.0 else 0.0
+            if (best is not None and s >= best[0]) or face in skip:
                 continue
             f = self.face_data[face]
             qx, qy, qz = a[0] + s * dx, a[1] + s * dy, a[2] + s * dz
@@ -247,6 +327,13 @@ class MeshIndex:
         u = f[4] * q[0] + f[5] * q[1] + f[6] * q[2] - f[7]
         v = f[8] * q[0] + f[9] * q[1] + f[10] * q[2] - f[11]
         return 1.0 - u - v, u, v
+
+    def contains(self, face: int, q: tuple[float, float, float]) -> bool:
+        """Whether q (in or near ``face``'s plane) projects into the closed triangle."""
+        f = self.face_data[face]
+        u = f[4] * q[0] + f[5] * q[1] + f[6] * q[2] - f[7]
+        v = f[8] * q[0] + f[9] * q[1] + f[10] * q[2] - f[11]
+        return u >= -1e-9 and v >= -1e-9 and u + v <= 1.0 + 1e-9
 
     def shaded_normal(self, face: int, weights: tuple[float, float, float]) -> tuple[float, ...]:
         """Unit normal interpolated from the vertex normals (force shading)."""
@@ -281,3 +368,30 @@ class MeshIndex:
             if hit is not None:
                 out[i] = hit[0] * max_depth
         return out
+
+
+def _closest_on_triangle(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest point to p on triangle abc (Voronoi regions of vertices, edges, face)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = ab @ ap, ac @ ap
+    if d1 <= 0 and d2 <= 0:
+        return a
+    bp = p - b
+    d3, d4 = ab @ bp, ac @ bp
+    if d3 >= 0 and d4 <= d3:
+        return b
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0 and d1 >= 0 and d3 <= 0:
+        return a + d1 / (d1 - d3) * ab
+    cp = p - c
+    d5, d6 = ab @ cp, ac @ cp
+    if d6 >= 0 and d5 <= d6:
+        return c
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0 and d2 >= 0 and d6 <= 0:
+        return a + d2 / (d2 - d6) * ac
+    va = d3 * d6 - d5 * d4
+    if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
+        return b + (d4 - d3) / ((d4 - d3) + (d5 - d6)) * (c - b)
+    denom = 1.0 / (va + vb + vc)
+    return a + ab * (vb * denom) + ac * (vc * denom)

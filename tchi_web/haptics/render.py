@@ -179,42 +179,60 @@ def _free(x: Vec) -> Contact:
 def _project_half_spaces(x: Vec, planes: list[tuple[Vec, float]]) -> Vec:
     """Closest point to x in the intersection of the half-spaces n·q >= o (up to three).
 
-    Enumerates the active subsets (the projection is unique: the set is convex).
+    The set is convex, so the projection is unique. A single plane's projection that keeps
+    the others is optimal (it is optimal for a larger set); otherwise the nearest feasible
+    projection onto two planes' line or the three planes' point is.
     """
-    best, best_d2 = None, math.inf
+    tol = 1e-9
+
+    def feasible(q: Vec) -> bool:
+        return all(n[0] * q[0] + n[1] * q[1] + n[2] * q[2] >= o - tol for n, o in planes)
+
+    if feasible(x):
+        return x
+    for plane in planes:
+        n, o = plane
+        r = o - (n[0] * x[0] + n[1] * x[1] + n[2] * x[2])
+        if r > 0.0:
+            q = (x[0] + r * n[0], x[1] + r * n[1], x[2] + r * n[2])
+            if feasible(q):
+                return q
+    best, best_d2 = x, math.inf
     k = len(planes)
-    for mask in range(1, 1 << k):
-        active = [planes[i] for i in range(k) if mask >> i & 1]
-        q = _project_equalities(x, active)
-        if q is None:
-            continue
-        if all(n[0] * q[0] + n[1] * q[1] + n[2] * q[2] >= o - 1e-9 for n, o in planes):
+    for subset in [(0, 1), (0, 2), (1, 2), (0, 1, 2)] if k == 3 else [(0, 1)] if k == 2 else []:
+        q = _project_equalities(x, [planes[i] for i in subset])
+        if q is not None and feasible(q):
             d2 = (q[0] - x[0]) ** 2 + (q[1] - x[1]) ** 2 + (q[2] - x[2]) ** 2
             if d2 < best_d2:
                 best, best_d2 = q, d2
-    return best if best is not None else x
+    return best
 
 
 def _project_equalities(x: Vec, planes: list[tuple[Vec, float]]) -> Vec | None:
     """Closest point to x on the intersection of the planes n·q = o (1 to 3 planes)."""
     r = [o - (n[0] * x[0] + n[1] * x[1] + n[2] * x[2]) for n, o in planes]
-    ns = [n for n, _ in planes]
     if len(planes) == 1:
-        (n,) = ns
+        n = planes[0][0]
         return x[0] + r[0] * n[0], x[1] + r[0] * n[1], x[2] + r[0] * n[2]
     if len(planes) == 2:
-        n1, n2 = ns
+        n1, n2 = planes[0][0], planes[1][0]
         c = n1[0] * n2[0] + n1[1] * n2[1] + n1[2] * n2[2]
         det = 1.0 - c * c
         if det < 1e-10:
             return None
         a1 = (r[0] - c * r[1]) / det
         a2 = (r[1] - c * r[0]) / det
-        return tuple(x[i] + a1 * n1[i] + a2 * n2[i] for i in range(3))  # type: ignore[return-value]
-    m = np.array(ns)
-    if abs(np.linalg.det(m)) < 1e-9:
+        return (x[0] + a1 * n1[0] + a2 * n2[0], x[1] + a1 * n1[1] + a2 * n2[1],
+                x[2] + a1 * n1[2] + a2 * n2[2])  # fmt: skip
+    (a, oa), (b, ob), (c, oc) = planes
+    # The point where three planes meet (Cramer's rule): q = (oa b×c + ob c×a + oc a×b) / det.
+    bc = (b[1] * c[2] - b[2] * c[1], b[2] * c[0] - b[0] * c[2], b[0] * c[1] - b[1] * c[0])
+    det = a[0] * bc[0] + a[1] * bc[1] + a[2] * bc[2]
+    if abs(det) < 1e-9:
         return None
-    return tuple(np.linalg.solve(m, [o for _, o in planes]).tolist())  # type: ignore[return-value]
+    ca = (c[1] * a[2] - c[2] * a[1], c[2] * a[0] - c[0] * a[2], c[0] * a[1] - c[1] * a[0])
+    ab = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    return tuple((oa * bc[i] + ob * ca[i] + oc * ab[i]) / det for i in range(3))  # type: ignore[return-value]
 
 
 class ProxyMesh:
@@ -274,29 +292,76 @@ class ProxyMesh:
         fd = self.index.face_data
         return [((fd[f][0], fd[f][1], fd[f][2]), fd[f][3]) for f in faces]
 
-    def _constrain(self, x: Vec) -> tuple[Vec, list[int]]:
-        """Move the proxy towards x, stopping on the faces its path meets (the god-object).
+    def _below(self, face: int, x: Vec) -> bool:
+        f = self.index.face_data[face]
+        return f[0] * x[0] + f[1] * x[1] + f[2] * x[2] < f[3]
 
-        Every tick starts unconstrained; each face the path enters adds its plane, and the goal
-        becomes the point nearest x on the planes so far (a plane, then a line); a third face
-        holds the proxy where it is. Returns the goal (on the planes) and their faces.
+    def _constrain(self, x: Vec) -> tuple[Vec, list[int]]:
+        """Move the proxy towards x over the surface; returns the goal and its faces.
+
+        The proxy casts towards its target and stops on the first face it enters; the target
+        becomes the point nearest x on the planes met so far (up to three: concave edges and
+        corners hold it between them). Sliding on one face, it walks over convex edges onto
+        the next face, and settles on the edge when the next face's nearest point lies back
+        across it, so it never floats off a convex vertex.
         """
+        idx = self.index
         current, target = self.proxy, x
         faces: list[int] = []
-        for _ in range(3):
-            hit = self.index.first_hit(current, target, faces)
-            if hit is None:
+        left: list[int] = []  # the face just walked off over a convex edge
+        visited: list[int] = []
+        hits: list[int] = []
+        for _ in range(24):
+            hit = idx.first_hit(current, target, faces + left)
+            left = []
+            if hit is not None:
+                s, face = hit
+                if s < 1e-9 and face in hits:  # turning round a saddle vertex: solve its fan
+                    vertex = idx.nearest_vertex(face, current)
+                    point, fan_face = idx.closest_in_fan(vertex, x)
+                    return point, [fan_face]
+                hits.append(face)
+                current = _lerp(current, target, s)
+                faces = [*faces[-2:], face]
+                target = _project_half_spaces(x, self._planes(faces))
+                faces = [f for f in faces if self._on_plane(f, target)]
+                if not faces:
+                    target = x
+                elif len(faces) == 1 and idx.contains(faces[0], target):
+                    return target, faces  # a slide within one triangle meets no other face
+                continue
+            if len(faces) != 1:
                 return target, faces
-            s, face = hit
-            current = tuple(current[i] + s * (target[i] - current[i]) for i in range(3))
-            faces.append(face)
-            if len(faces) == 3:
-                break
-            goal = _project_equalities(x, self._planes(faces))
-            if goal is None:  # parallel planes: nowhere to slide
-                break
-            target = goal
+            f = faces[0]
+            exit_ = idx.exit_edge(f, current, target)
+            if exit_ is None or idx.neighbours[f][exit_[1]] < 0 or not idx.convex[f][exit_[1]]:
+                return target, faces  # inside, past an open border, or onto a concave edge
+            nb = idx.neighbours[f][exit_[1]]
+            current = _lerp(current, target, exit_[0])
+            left = [f]
+            if nb in visited:  # circling a convex vertex: the nearest point is the vertex
+                common = set(idx.face_vertices(f)) & set(idx.face_vertices(nb))
+                common &= set.intersection(*(set(idx.face_vertices(v)) for v in visited))
+                if common:
+                    return tuple(idx.vertices[common.pop()].tolist()), [f, nb]
+                return current, [f]
+            visited.append(f)
+            if not self._below(nb, x):
+                faces, target = [], x
+                continue
+            g = _project_equalities(x, self._planes([nb]))
+            p1, p2 = idx.shared_edge(f, nb)
+            far = next(k for k, v in enumerate(idx.face_vertices(nb)) if v not in (p1, p2))
+            if idx.barycentric(nb, g)[far] < 0.0:  # the nearest point is back across the edge
+                return _on_segment(x, idx.vertices[p1], idx.vertices[p2]), [f, nb]
+            faces, target = [nb], g
+            if idx.contains(nb, g):
+                return g, faces
         return current, faces
+
+    def _on_plane(self, face: int, q: Vec) -> bool:
+        f = self.index.face_data[face]
+        return abs(f[0] * q[0] + f[1] * q[1] + f[2] * q[2] - f[3]) < 1e-9
 
     def _fast(self, x: Vec) -> tuple[Vec, list[int]] | None:
         """The goal when it stays on last tick's faces (one face, or two sharing an edge).
@@ -307,13 +372,20 @@ class ProxyMesh:
         faces = self.faces
         if not faces or len(faces) > 2:
             return None
+        if len(faces) == 2:
+            a, b = faces
+            nbs = self.index.neighbours[a]
+            if b not in nbs or self.index.convex[a][nbs.index(b)]:
+                return None  # a convex edge: the proxy may walk off it, ask the full query
         fd = self.index.face_data
         planes = self._planes(faces)
-        if any(n[0] * x[0] + n[1] * x[1] + n[2] * x[2] >= o for n, o in planes):
-            return None  # not below every plane: the constraint set may change
-        g = _project_equalities(x, planes)
-        if g is None:
-            return None
+        if all(n[0] * x[0] + n[1] * x[1] + n[2] * x[2] >= o for n, o in planes):
+            return None  # lifting off: the path may meet other faces
+        if len(faces) == 1:
+            g = _project_equalities(x, planes)
+        else:  # a concave edge: one face or both may hold the proxy
+            g = _project_half_spaces(x, planes)
+            faces = [f for f in faces if self._on_plane(f, g)]
         margin = 1e-9 if len(faces) == 1 else -1e-9
         for f in faces:
             d = fd[f]
@@ -327,27 +399,43 @@ class ProxyMesh:
         """Advance the proxy to the device point x (m) with velocity v (m/s)."""
         if self.proxy[0] != self.proxy[0]:  # NaN: first step
             self.reset(x)
+        if self.stuck and self.faces and self.friction.static > 0.0:
+            held = self._hold(x, v)
+            if held is not None:
+                return held
+        was_free = not self.faces
         fast = self._fast(x)
         goal, faces = fast if fast is not None else self._constrain(x)
+        self.faces = faces
         dx, dy, dz = goal[0] - x[0], goal[1] - x[1], goal[2] - x[2]
         depth = math.sqrt(dx * dx + dy * dy + dz * dz)
-        self.faces = faces
         if not faces or depth < _EPS:
-            self.proxy, self.stuck = goal, False
+            self.proxy = goal
+            self.stuck = bool(faces)  # a fingertip touches down at rest
             return _free(x) if not faces else Contact((0.0, 0.0, 0.0), goal, False, face=faces[-1])
         face = faces[-1]
         n = (dx / depth, dy / depth, dz / depth)
-        w0, w1, w2 = self.index.barycentric(face, goal)
-        w0, w1, w2 = max(w0, 0.0), max(w1, 0.0), max(w2, 0.0)
-        total = w0 + w1 + w2 or 1.0
-        weights = (w0 / total, w1 / total, w2 / total)
-        ns = self.index.shaded_normal(face, weights) if self.shading else n
+        weights = self._weights(face, goal)
         normal_force, layer = self._normal_force(depth, face, weights, goal)
         proxy = goal
-        if len(faces) == 1 and self.friction.static > 0.0:
-            proxy = self._friction(goal, n, normal_force)
+        if was_free:
+            self.stuck = True
+        elif len(faces) == 1 and self.friction.static > 0.0:
+            proxy = self._drag(goal, face, normal_force)
         else:
             self.stuck = False
+        return self._contact(x, v, proxy, goal, n, depth, face, weights, normal_force, layer)
+
+    def _weights(self, face: int, q: Vec) -> Vec:
+        """Barycentric weights of q in ``face``, clipped to the triangle."""
+        w0, w1, w2 = self.index.barycentric(face, q)
+        w0, w1, w2 = max(w0, 0.0), max(w1, 0.0), max(w2, 0.0)
+        total = w0 + w1 + w2 or 1.0
+        return w0 / total, w1 / total, w2 / total
+
+    def _contact(self, x, v, proxy, goal, n, depth, face, weights, normal_force, layer) -> Contact:
+        """The force: normal force along the (shaded) normal, friction spring, damping."""
+        ns = self.index.shaded_normal(face, weights) if self.shading else n
         vn = v[0] * n[0] + v[1] * n[1] + v[2] * n[2]
         magnitude = max(normal_force - self.damping * vn, 0.0)
         k = self.stiffness
@@ -355,6 +443,52 @@ class ProxyMesh:
         force = (magnitude * ns[0] + k * tx, magnitude * ns[1] + k * ty, magnitude * ns[2] + k * tz)
         self.proxy = (proxy[0] + _LIFT * n[0], proxy[1] + _LIFT * n[1], proxy[2] + _LIFT * n[2])
         return Contact(force, proxy, True, depth, layer, face)
+
+    def _hold(self, x: Vec, v: Vec) -> Contact | None:
+        """The stuck proxy, if x is still inside the static friction cone anchored at it."""
+        face = self.faces[-1]
+        f = self.index.face_data[face]
+        n = (f[0], f[1], f[2])
+        dist = n[0] * x[0] + n[1] * x[1] + n[2] * x[2] - f[3]
+        if dist >= 0.0:
+            return None
+        p = self.proxy
+        off = n[0] * p[0] + n[1] * p[1] + n[2] * p[2] - f[3]
+        anchor = (p[0] - off * n[0], p[1] - off * n[1], p[2] - off * n[2])
+        if not self.index.contains(face, anchor):
+            self.stuck = False
+            return None
+        foot = (x[0] - dist * n[0], x[1] - dist * n[1], x[2] - dist * n[2])
+        stretch = math.dist(anchor, foot)
+        weights = self._weights(face, anchor)
+        normal_force, layer = self._normal_force(-dist, face, weights, anchor)
+        if self.stiffness * stretch > self.friction.static * normal_force:
+            self.stuck = False
+            return None
+        return self._contact(x, v, anchor, foot, n, -dist, face, weights, normal_force, layer)
+
+    def _drag(self, goal: Vec, face: int, normal_force: float) -> Vec:
+        """Sliding: the proxy trails the goal on the dynamic friction cone, or sticks again.
+
+        The trailing point stays on ``face``; where it would leave the triangle the proxy
+        takes the goal (friction resumes on the next face).
+        """
+        f = self.index.face_data[face]
+        p = self.proxy
+        off = f[0] * p[0] + f[1] * p[1] + f[2] * p[2] - f[3]
+        ps = (p[0] - off * f[0], p[1] - off * f[1], p[2] - off * f[2])  # old proxy on the face
+        if not self.index.contains(face, ps):
+            self.stuck = False
+            return goal
+        tx, ty, tz = ps[0] - goal[0], ps[1] - goal[1], ps[2] - goal[2]
+        stretch = math.sqrt(tx * tx + ty * ty + tz * tz)
+        reach = self.friction.dynamic * normal_force / self.stiffness
+        if stretch <= reach:
+            self.stuck = True
+            return ps
+        self.stuck = False
+        scale = reach / stretch
+        return goal[0] + scale * tx, goal[1] + scale * ty, goal[2] + scale * tz
 
     def _normal_force(self, depth, face, weights, goal) -> tuple[float, str]:
         if self.tissue is None:
@@ -369,24 +503,6 @@ class ProxyMesh:
                 factor *= 1.0 + (region.factor - 1.0) * weight
         force, layer = self.tissue.force(depth, h, factor)
         return min(force, self.max_force), layer
-
-    def _friction(self, goal: Vec, n: Vec, normal_force: float) -> Vec:
-        """Stick inside the static friction cone, slide on the dynamic cone's edge."""
-        p = self.proxy
-        off = (p[0] - goal[0]) * n[0] + (p[1] - goal[1]) * n[1] + (p[2] - goal[2]) * n[2]
-        ps = (p[0] - off * n[0], p[1] - off * n[1], p[2] - off * n[2])  # old proxy on the plane
-        tx, ty, tz = ps[0] - goal[0], ps[1] - goal[1], ps[2] - goal[2]
-        stretch = math.sqrt(tx * tx + ty * ty + tz * tz)
-        k = self.stiffness
-        if self.stuck and k * stretch <= self.friction.static * normal_force:
-            return ps
-        reach = self.friction.dynamic * normal_force / k
-        if stretch <= reach:
-            self.stuck = True
-            return ps
-        self.stuck = False
-        scale = reach / stretch
-        return goal[0] + scale * tx, goal[1] + scale * ty, goal[2] + scale * tz
 
 
 @dataclass(kw_only=True)
@@ -448,6 +564,20 @@ class Corner:
         proxy = _project_half_spaces(x, planes)
         depth = math.sqrt(sum((proxy[i] - x[i]) ** 2 for i in range(3)))
         return Contact(force, proxy, True, depth, "surface")  # type: ignore[arg-type]
+
+
+def _lerp(a: Vec, b: Vec, s: float) -> Vec:
+    return a[0] + s * (b[0] - a[0]), a[1] + s * (b[1] - a[1]), a[2] + s * (b[2] - a[2])
+
+
+def _on_segment(x: Vec, p1: np.ndarray, p2: np.ndarray) -> Vec:
+    """The point of segment p1-p2 nearest x."""
+    a = p1.tolist()
+    d = (p2 - p1).tolist()
+    dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    t = ((x[0] - a[0]) * d[0] + (x[1] - a[1]) * d[1] + (x[2] - a[2]) * d[2]) / dd if dd else 0.0
+    t = min(max(t, 0.0), 1.0)
+    return a[0] + t * d[0], a[1] + t * d[1], a[2] + t * d[2]
 
 
 def _unit(v: Sequence[float], name: str) -> Vec:

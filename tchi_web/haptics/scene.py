@@ -14,13 +14,13 @@ cable tensions (always inside the limits) that a device would get.
 from __future__ import annotations
 
 import math
+import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 import trimesh
 
 from tchi_web.core import (

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
+from tchi_web.haptics.anatomy import Anatomy
+from tchi_web.haptics.mesh import MeshIndex
 from tchi_web.haptics.scene import HapticStep
 
-__all__ = ["SIMULATE_COLUMNS", "read_trajectory", "step_row"]
+__all__ = ["SIMULATE_COLUMNS", "palpation_trajectory", "read_trajectory", "step_row"]
 
 SIMULATE_COLUMNS = (
     "t", "x", "y", "z", "proxy_x", "proxy_y", "proxy_z",
@@ -65,3 +71,59 @@ def step_row(step: HapticStep) -> list:
         step.t, *step.position, *step.proxy, *step.desired, *step.rendered, *step.tensions,
         int(step.feasible), int(step.in_contact), step.depth, step.object, step.layer,
     ]  # fmt: skip
+
+
+def palpation_trajectory(
+    anatomy: Anatomy,
+    *,
+    rate_hz: float = 1000.0,
+    depth_m: float = 0.005,
+    sites: Sequence[str] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A scripted palpation session on the back, as a student would do it.
+
+    At each candidate site (all 12 by default): come in from 20 mm off the skin, press to
+    ``depth_m`` in 0.25 s, rub in a 3 mm circle twice in 0.5 s, lift in 0.2 s; then sweep down
+    the midline from C7 to L5, 3 mm deep, feeling the spinous processes.
+
+    Returns:
+        t: (N,) s, and positions: (N, 3) m, sampled at ``rate_hz``.
+    """
+    index = MeshIndex(anatomy.skin.vertices, anatomy.skin.faces)
+    dt = 1.0 / rate_hz
+
+    def on_skin(point: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        hit = index.first_hit(tuple(point + 0.03 * normal), tuple(point - 0.03 * normal))
+        return point if hit is None else point + (0.03 - 0.06 * hit[0]) * normal
+
+    def ramp(a: np.ndarray, b: np.ndarray, seconds: float) -> np.ndarray:
+        s = np.linspace(0.0, 1.0, max(2, round(seconds * rate_hz)), endpoint=False)
+        s = 0.5 - 0.5 * np.cos(np.pi * s)  # smooth start and stop
+        return a + s[:, None] * (b - a)
+
+    parts = []
+    names = list(anatomy.sites) if sites is None else list(sites)
+    for name in names:
+        site = anatomy.sites[name]
+        skin, normal = np.asarray(site["skin"]), np.asarray(site["normal"])
+        out, pressed = skin + 0.02 * normal, skin - depth_m * normal
+        e1 = np.cross(normal, [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(normal, e1)
+        angle = np.linspace(0.0, 4.0 * np.pi, round(0.5 * rate_hz), endpoint=False)
+        rub = pressed + 0.003 * (np.sin(angle)[:, None] * e1 + (1 - np.cos(angle))[:, None] * e2)
+        parts += [ramp(out, pressed, 0.25), rub, ramp(rub[-1], out, 0.2)]
+    marks = [anatomy.landmarks[label] for label in anatomy.landmarks]
+    line = []
+    for a, b in itertools.pairwise(marks):
+        for s in np.linspace(0.0, 1.0, 40, endpoint=False):
+            p = (1 - s) * np.asarray(a["skin"]) + s * np.asarray(b["skin"])
+            n = (1 - s) * np.asarray(a["normal"]) + s * np.asarray(b["normal"])
+            n /= np.linalg.norm(n)
+            line.append(on_skin(p, n) - 0.003 * n)
+    line = np.array(line)
+    sweep = np.concatenate([ramp(line[i], line[i + 1], 0.0125) for i in range(len(line) - 1)])
+    start = np.asarray(marks[0]["skin"]) + 0.02 * np.asarray(marks[0]["normal"])
+    parts += [ramp(start, line[0], 0.3), sweep]
+    positions = np.concatenate(parts)
+    return np.arange(len(positions)) * dt, positions

@@ -1,0 +1,103 @@
+"""Benchmark of haptic rendering on the bundled back: the whole pipeline per servo step.
+
+Runs `HapticPipeline.step` (contact, tissue force, friction, map_force, tensions) along a scripted
+palpation session (12 candidate sites pressed and rubbed, then a sweep down the midline) and
+prints the median and p99 per step. As the baseline it times `trimesh.proximity.closest_point`
+(the naive query) on points of the same trajectory, printed as a ratio. Then it replays the
+session without friction and compares the proxy's distance to the fingertip with the exact
+closest-point distance (the proxy's distance error).
+
+Run: python bench/haptics.py [--baseline-points N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import trimesh
+
+from tchi_web.haptics.render import Friction
+from tchi_web.haptics.scene import SCENES, HapticPipeline, load_scene
+from tchi_web.haptics.trajectory import palpation_trajectory
+
+
+def run(pipeline: HapticPipeline, t: np.ndarray, positions: np.ndarray):
+    pipeline.reset(positions[0])
+    steps, times = [], np.empty(len(t))
+    clock = time.perf_counter_ns
+    rows = positions.tolist()
+    for i, (ti, p) in enumerate(zip(t.tolist(), rows, strict=True)):
+        t0 = clock()
+        steps.append(pipeline.step(ti, p))
+        times[i] = clock() - t0
+    return steps, times / 1e3
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--baseline-points",
+        type=int,
+        default=200,
+        help="points timed with trimesh's closest_point (default 200)",
+    )
+    args = parser.parse_args()
+
+    scene = load_scene(SCENES / "back.toml")
+    skin = scene.anatomy.skin
+    t, positions = palpation_trajectory(scene.anatomy)
+    pipeline = HapticPipeline(scene)
+    run(pipeline, t[:2000], positions[:2000])  # warm-up
+    steps, times = run(pipeline, t, positions)
+    contact = np.array([s.in_contact for s in steps])
+    feasible = np.array([s.feasible for s in steps])
+    print(
+        f"haptic pipeline on the bundled back ({len(skin.faces)} skin triangles, "
+        f"{scene.triangles} in the scene), {len(t)} steps of a palpation session "
+        f"({100 * contact.mean():.0f}% in contact, {100 * feasible[contact].mean():.0f}% of "
+        "contact forces renderable as asked)"
+    )
+    med, p99 = np.median(times), np.percentile(times, 99)
+    print(
+        f"pipeline step: median {med:.1f} µs, p99 {p99:.1f} µs, max {times.max():.0f} µs "
+        f"(targets: median <= 50 µs, p99 <= 200 µs)"
+    )
+    in_contact = times[contact]
+    print(
+        f"  in contact: median {np.median(in_contact):.1f} µs, p99 "
+        f"{np.percentile(in_contact, 99):.1f} µs"
+    )
+
+    pick = np.linspace(0, len(t) - 1, args.baseline_points).astype(int)
+    trimesh.proximity.closest_point(skin, positions[pick[:2]])  # build its tree first
+    base = np.empty(len(pick))
+    for k, i in enumerate(pick):
+        t0 = time.perf_counter_ns()
+        trimesh.proximity.closest_point(skin, positions[i : i + 1])
+        base[k] = (time.perf_counter_ns() - t0) / 1e3
+    print(
+        f"baseline trimesh.proximity.closest_point on {len(pick)} of the points: median "
+        f"{np.median(base):.0f} µs -> pipeline is {np.median(base) / med:.0f}x faster "
+        "(target >= 100x)"
+    )
+
+    frictionless = load_scene(SCENES / "back.toml")
+    for obj in frictionless.objects:
+        obj.renderer.friction = Friction()
+    exact_steps, _ = run(HapticPipeline(frictionless), t, positions)
+    touching = np.flatnonzero([s.in_contact for s in exact_steps])
+    sample = touching[np.linspace(0, len(touching) - 1, 2000).astype(int)]
+    proxy_distance = np.array([exact_steps[i].depth for i in sample])
+    _, exact, _ = trimesh.proximity.closest_point(skin, positions[sample])
+    error = np.abs(proxy_distance - exact) * 1e3
+    print(
+        f"proxy distance error vs exact closest points ({len(sample)} contact steps, no "
+        f"friction): median {np.median(error):.4f} mm, p99 {np.percentile(error, 99):.4f} mm, "
+        f"max {error.max():.4f} mm (target < 0.1 mm)"
+    )
+
+
+if __name__ == "__main__":
+    main()
