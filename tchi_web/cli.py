@@ -9,6 +9,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -295,10 +296,215 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run the servo loop on a device, without the web app",
+        description="Run the haptic servo loop: read the device, render the scene, map the "
+        "forces into the tension limits, command the cables, record every tick.",
+    )
+    p.add_argument(
+        "--device",
+        default="sim",
+        help="sim[?script=hold|push|palpate], udp://HOST:PORT, serial://PATH, "
+        "replay://FILE (default sim)",
+    )
+    p.add_argument("--scene", default=None, help="scene file (default scenes/back.toml)")
+    p.add_argument("--mode", choices=("force", "position", "combined"), default="force")
+    p.add_argument(
+        "--target",
+        default=None,
+        help="position-control target: X,Y,Z in m or a landmark such as T6",
+    )
+    p.add_argument("--duration", type=_number, default=None, help="seconds (default: until ^C)")
+    p.add_argument("--rate", type=_number, default=1000.0, help="loop rate, Hz (default 1000)")
+    p.add_argument("--out", default=None, help="recording: .tchi (binary) or .csv")
+    p.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
+    p.set_defaults(run=_run)
+
+
+def _scene_path(value: str | None):
+    from tchi_web.haptics.scene import SCENES
+
+    return SCENES / "back.toml" if value is None else value
+
+
+def _parse_target(value: str | None, scene):
+    if value is None:
+        return None
+    if scene.anatomy is not None and value in scene.anatomy.landmarks:
+        mark = scene.anatomy.landmarks[value]
+        return [s + 0.01 * n for s, n in zip(mark["skin"], mark["normal"], strict=True)]
+    try:
+        parts = [float(v) for v in value.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) != 3 or not all(math.isfinite(v) for v in parts):
+        raise UsageError(f"tchi-web run: --target must be X,Y,Z in m or a landmark, got {value!r}")
+    return parts
+
+
+def _run(args: argparse.Namespace) -> int:
+    import signal
+    import tempfile
+
+    from tchi_web.devices.recording import Recorder, read_recording
+    from tchi_web.devices.servo import ServoLoop, open_device
+    from tchi_web.haptics.scene import load_scene
+
+    scene = load_scene(_scene_path(args.scene))
+    target = _parse_target(args.target, scene)
+    if args.duration is not None and args.duration <= 0:
+        raise UsageError("tchi-web run: --duration must be > 0 s")
+    device = open_device(args.device, scene, rate_hz=args.rate)
+    recorder = None
+    csv_out = None
+    if args.out is not None:
+        path = args.out
+        if str(path).endswith(".csv"):
+            csv_out = path
+            path = tempfile.mktemp(suffix=".tchi", dir=os.path.dirname(os.path.abspath(path)))
+        recorder = Recorder(
+            path,
+            objects=[o.name for o in scene.objects],
+            meta={
+                "scene": str(_scene_path(args.scene)),
+                "device": args.device,
+                "mode": args.mode,
+                "rate_hz": args.rate,
+            },
+        )
+    loop = ServoLoop(
+        device, scene, mode=args.mode, rate_hz=args.rate, target=target, recorder=recorder
+    )
+    previous = signal.signal(signal.SIGTERM, lambda *_: loop.stop_event.set())
+    try:
+        stats = loop.run(args.duration)
+    except KeyboardInterrupt:
+        loop.stop_event.set()
+        stats = loop.stats
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if recorder is not None:
+            recorder.close()
+    if csv_out is not None:
+        read_recording(recorder.path).to_csv(csv_out)
+        os.unlink(recorder.path)
+    summary = stats.as_dict()
+    print(
+        f"{stats.ticks} ticks in {stats.duration_s:.3f} s: {stats.rate_hz:.1f} Hz, jitter p50 "
+        f"{stats.jitter_p50_ms:.3f} ms, p99 {stats.jitter_p99_ms:.3f} ms, {stats.missed} missed,"
+        f" {stats.over_2ms} periods over 2 ms, {stats.stale} stale samples"
+    )
+    if args.json:
+        print(json.dumps(summary))
+    if stats.link_lost:
+        print(
+            f"tchi-web run: device link lost ({stats.message}); cables commanded to t_min",
+            file=sys.stderr,
+        )
+        return 3
+    return 0
+
+
+def _emulate_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "emulate",
+        help="emulate TCHI firmware (protocol v1) in this process",
+        description="Behave as the device's firmware: integrate a simulated TCHI at 1 kHz, "
+        "answer with encoder counts, apply commanded tensions within limits, trip a 20 ms "
+        "watchdog.",
+    )
+    p.add_argument(
+        "--listen",
+        required=True,
+        help="udp://HOST:PORT (port 0 picks one) or serial://pty (a pseudo-terminal)",
+    )
+    p.add_argument("--scene", default=None, help="scene file for geometry, limits, start")
+    p.add_argument(
+        "--script",
+        choices=("hold", "push", "palpate"),
+        default="hold",
+        help="what the simulated user does (default hold)",
+    )
+    p.add_argument("--rate", type=_number, default=1000.0, help="firmware rate, Hz (1000)")
+    p.add_argument("--watchdog", type=_number, default=0.020, help="watchdog period, s (0.020)")
+    p.add_argument("--monitor", default=None, help="udp://HOST:PORT that gets every sample too")
+    p.set_defaults(run=_emulate)
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    import signal
+    from urllib.parse import urlparse
+
+    from tchi_web.devices.device import FingerPhysics, scripted_target
+    from tchi_web.devices.link import DeviceEmulator, SerialTransport, UdpTransport, open_pty
+    from tchi_web.haptics.scene import load_scene
+
+    scene = load_scene(_scene_path(args.scene))
+    trajectory = None
+    script = args.script
+    if script == "palpate":
+        if scene.anatomy is None:
+            raise UsageError("tchi-web emulate: --script palpate needs a scene with the back")
+        from tchi_web.haptics.trajectory import palpation_trajectory
+
+        trajectory, script = palpation_trajectory(scene.anatomy), "trajectory"
+    physics = FingerPhysics(
+        scene.geometry,
+        scene.hardware,
+        scene.limits,
+        scene.start,
+        scripted_target(script, scene.start, trajectory=trajectory),
+    )
+    uri = urlparse(args.listen)
+    if uri.scheme == "udp" and uri.hostname and uri.port is not None:
+        try:
+            transport = UdpTransport.listen(uri.hostname, uri.port)
+        except OSError as exc:
+            raise UsageError(f"tchi-web emulate: cannot listen on {args.listen} ({exc})") from None
+        address = transport.address
+    elif args.listen == "serial://pty":
+        master, path = open_pty()
+        transport, address = SerialTransport(fd=master), f"serial://{path}"
+    else:
+        raise UsageError(
+            f"tchi-web emulate: --listen must be udp://HOST:PORT or serial://pty, "
+            f"got {args.listen!r}"
+        )
+    monitor = None
+    if args.monitor:
+        m = urlparse(args.monitor)
+        if m.scheme != "udp" or not m.hostname or not m.port:
+            raise UsageError("tchi-web emulate: --monitor must be udp://HOST:PORT")
+        monitor = (m.hostname, m.port)
+    emulator = DeviceEmulator(
+        transport,
+        physics,
+        scene.limits,
+        rate_hz=args.rate,
+        watchdog_s=args.watchdog,
+        monitor=monitor,
+    )
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: emulator.stop_event.set())
+    print(f"listening on {address}", flush=True)
+    emulator.serve()
+    stats = transport.stats
+    print(
+        f"stopped: {emulator.seq} samples sent, {stats.received} frames received, "
+        f"{stats.corrupt} corrupt, {stats.lost} lost",
+        flush=True,
+    )
+    return 0
+
+
 _COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _solve_parser,
     _inspect_parser,
     _simulate_parser,
+    _run_parser,
+    _emulate_parser,
 ]
 
 

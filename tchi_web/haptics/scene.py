@@ -163,9 +163,11 @@ class HapticPipeline:
             obj.renderer.reset(position)
         self._previous = None
 
-    def step(self, t: float, position: Sequence[float]) -> HapticStep:
-        """Render one tick at time ``t`` (s) with the fingertip at ``position`` (m)."""
-        x = (float(position[0]), float(position[1]), float(position[2]))
+    def contact(
+        self, t: float, x: tuple[float, float, float]
+    ) -> tuple[tuple[float, ...], Contact | None, str]:
+        """Every object's contact at time ``t`` (s), fingertip x (m): (desired force N, deepest
+        contact or None, its object's name)."""
         if self._previous is None or t <= self._previous[0]:
             v = (0.0, 0.0, 0.0)
         else:
@@ -184,7 +186,16 @@ class HapticPipeline:
                 fz += c.force[2]
                 if deepest is None or c.depth > deepest.depth:
                     deepest, name = c, obj.name
-        desired = (fx, fy, fz)
+        return (fx, fy, fz), deepest, name
+
+    def step(self, t: float, position: Sequence[float]) -> HapticStep:
+        """Render one tick at time ``t`` (s) with the fingertip at ``position`` (m)."""
+        x = (float(position[0]), float(position[1]), float(position[2]))
+        desired, deepest, name = self.contact(t, x)
+        return self.map(t, x, desired, deepest, name)
+
+    def map(self, t: float, x, desired, deepest: Contact | None, name: str) -> HapticStep:
+        """The feasibility filter: `map_force` of ``desired`` with the scene's strategy."""
         limits = self.scene.limits
         try:
             mapped = map_force(self.scene.geometry, x, desired, limits, self.scene.strategy)

@@ -1,0 +1,65 @@
+"""Benchmark of the servo loop at 1 kHz against the device emulator over UDP.
+
+Starts ``tchi-web emulate`` as a separate process on 127.0.0.1, runs the servo loop against it
+for ``--seconds`` (60 by default) with the wall scene (the emulated user pushing into the wall),
+then again with the haptic back scene (the emulated student palpating the 12 candidate sites),
+and prints for each: achieved rate, period jitter p50/p99, the share of periods over 2 ms,
+missed deadlines, link counters and the mean time per stage.
+
+Run: python bench/loop.py [--seconds 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+from tchi_web.devices.servo import ServoLoop, open_device
+from tchi_web.haptics.scene import SCENES, load_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(scene_name: str, script: str, seconds: float) -> None:
+    emulator = subprocess.Popen(
+        [sys.executable, "-m", "tchi_web", "emulate", "--listen", "udp://127.0.0.1:0",
+         "--scene", str(SCENES / scene_name), "--script", script],
+        stdout=subprocess.PIPE, text=True, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        uri = emulator.stdout.readline().strip().removeprefix("listening on ")
+        scene = load_scene(SCENES / scene_name)
+        loop = ServoLoop(open_device(uri, scene), scene)
+        stats = loop.run(seconds)
+    finally:
+        emulator.terminate()
+        emulator.wait(10)
+    periods = max(stats.ticks - 1, 1)
+    stages = ", ".join(f"{k} {v:.1f}" for k, v in stats.stage_us.items())
+    print(f"{scene_name} ({script}), {seconds:g} s at 1 kHz over UDP to {uri}:")
+    print(
+        f"  rate {stats.rate_hz:.2f} Hz ({100 * (stats.rate_hz / 1000 - 1):+.3f}% of 1 kHz; "
+        f"target within 1%), jitter p50 {stats.jitter_p50_ms:.4f} ms, p99 "
+        f"{stats.jitter_p99_ms:.4f} ms"
+    )
+    print(
+        f"  periods over 2 ms: {stats.over_2ms} of {periods} "
+        f"({100 * stats.over_2ms / periods:.3f}%; target < 0.1%), missed deadlines "
+        f"{stats.missed}, stale samples {stats.stale}, link lost {stats.link_lost}"
+    )
+    print(f"  link: {stats.link}")
+    print(f"  mean time per stage, µs: {stages}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="length of each run, s")
+    args = parser.parse_args()
+    run("wall.toml", "push", args.seconds)
+    run("back.toml", "palpate", args.seconds)
+
+
+if __name__ == "__main__":
+    main()

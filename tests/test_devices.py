@@ -1,0 +1,533 @@
+"""Devices and the servo loop with real parts: emulator processes, UDP, a pty, SIGKILL."""
+
+import csv
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from tchi_web.devices.device import FingerPhysics, SimulatedDevice, scripted_target
+from tchi_web.devices.protocol import (
+    Command,
+    Fault,
+    FrameError,
+    MessageType,
+    Sample,
+    SequenceTracker,
+    Status,
+    StreamDecoder,
+    decode,
+    encode,
+)
+from tchi_web.devices.recording import ROW, read_recording
+from tchi_web.devices.servo import ServoLoop
+from tchi_web.haptics.scene import SCENES, load_scene
+
+WALL = str(SCENES / "wall.toml")
+
+
+# ----------------------------------------------------------------------------- protocol
+
+
+def test_frames_round_trip_and_reject_corruption():
+    sample = Sample((1, -2, 300000), (0.22, 1.5, 16.0), 1234, Status.ENABLED, Fault.WATCHDOG)
+    data = encode(MessageType.SAMPLE, 7, 123456789, sample.pack())
+    frame = decode(data)
+    assert (frame.type, frame.seq, frame.timestamp_us) == (MessageType.SAMPLE, 7, 123456789)
+    back = Sample.unpack(frame.payload)
+    assert back.counts == sample.counts and back.faults == Fault.WATCHDOG
+    assert back.applied == pytest.approx(sample.applied)
+    command = Command((0.3, 2.0, 5.0))
+    assert Command.unpack(
+        decode(encode(MessageType.COMMAND, 1, 0, command.pack())).payload
+    ).values == pytest.approx(command.values)
+    for i in range(len(data)):  # every single flipped bit is caught
+        bad = bytearray(data)
+        bad[i] ^= 1 << (i % 8)
+        with pytest.raises(FrameError):
+            decode(bytes(bad))
+    with pytest.raises(FrameError, match="too short"):
+        decode(data[:10])
+
+
+def test_stream_decoder_resynchronises_after_garbage():
+    frames = [encode(MessageType.HEARTBEAT, i, i * 1000) for i in range(5)]
+    rng = random.Random(1)
+    stream = b"".join(
+        bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 40))) + f for f in frames
+    )
+    corrupt = bytearray(frames[2])
+    corrupt[-1] ^= 0xFF
+    stream += bytes(corrupt) + frames[0]
+    decoder = StreamDecoder()
+    got = []
+    for k in range(0, len(stream), 7):  # arriving in small pieces
+        got += decoder.feed(stream[k : k + 7])
+    assert [f.seq for f in got] == [0, 1, 2, 3, 4, 0]
+    assert decoder.corrupt >= 6
+
+
+def test_sequence_tracker_counts_loss_duplicates_and_reordering():
+    tracker = SequenceTracker()
+    accepted = [tracker.accept(s) for s in (1, 2, 5, 4, 5, 6, 9, 9, 2**32 - 1)]
+    assert accepted == [True, True, True, False, False, True, True, False, False]
+    s = tracker.stats
+    assert (s.received, s.duplicated, s.reordered) == (5, 2, 2)  # 5 and 9 came twice
+    assert s.lost == 2 + 2 - 1  # 3, 4 missing then 4 late; 7, 8 missing; 2**32-1 never was
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+def tchi(*args, **kwargs):
+    return subprocess.Popen(
+        [sys.executable, "-m", "tchi_web", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kwargs,
+    )
+
+
+class Emulator:
+    def __init__(self, *args):
+        self.proc = tchi("emulate", *args)
+        line = self.proc.stdout.readline().strip()
+        assert line.startswith("listening on "), line + self.proc.stderr.read()
+        self.uri = line.removeprefix("listening on ")
+
+    @property
+    def port(self) -> int:
+        return int(self.uri.rsplit(":", 1)[1])
+
+    def stop(self) -> str:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        out, _ = self.proc.communicate(timeout=10)
+        return out
+
+
+@pytest.fixture
+def emulator():
+    started = []
+
+    def start(*args):
+        e = Emulator(*args)
+        started.append(e)
+        return e
+
+    yield start
+    for e in started:
+        if e.proc.poll() is None:
+            e.proc.kill()
+            e.proc.wait()
+
+
+def finish(proc, timeout=30):
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
+
+
+def last_json(out):
+    import json
+
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_driver_against_the_emulator_over_udp(emulator, tmp_path):
+    emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL, "--script", "push")
+    out = tmp_path / "run.csv"
+    rc, stdout, err = finish(
+        tchi(
+            "run",
+            "--device",
+            emu.uri,
+            "--scene",
+            WALL,
+            "--duration",
+            "1.5",
+            "--out",
+            str(out),
+            "--json",
+        )
+    )
+    assert rc == 0, err
+    stats = last_json(stdout)
+    assert stats["ticks"] == 1500 and not stats["link_lost"]
+    assert stats["link"]["received"] > 1300 and stats["link"]["corrupt"] == 0
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 1500
+    y = np.array([float(r["y"]) for r in rows])
+    assert y[-1] - y[0] > 0.03  # the emulated user pushes +y
+    t = np.array([[float(r[k]) for k in ("t1", "t2", "t3")] for r in rows])
+    assert t.min() >= 0.22 - 1e-12 and t.max() <= 16.638
+    assert "stopped:" in emu.stop()  # clean exit on SIGTERM
+    assert emu.proc.returncode == 0
+
+
+def test_driver_against_the_emulator_over_a_pty(emulator):
+    emu = emulator("--listen", "serial://pty", "--scene", WALL)
+    assert emu.uri.startswith("serial:///dev/")
+    rc, stdout, err = finish(
+        tchi(
+            "run",
+            "--device",
+            emu.uri + "?baud=921600",
+            "--scene",
+            WALL,
+            "--duration",
+            "1",
+            "--json",
+        )
+    )
+    assert rc == 0, err
+    stats = last_json(stdout)
+    assert stats["link"]["received"] > 800 and not stats["link_lost"]
+
+
+class LossyRelay(threading.Thread):
+    """UDP relay host <-> emulator: drops 20%, delays some (reordering), flips bits in some."""
+
+    def __init__(self, target_port: int):
+        super().__init__(daemon=True)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.port = self.sock.getsockname()[1]
+        self.device = ("127.0.0.1", target_port)
+        self.host = None
+        self.rng = random.Random(7)
+        self.held = []
+        self.stop = threading.Event()
+        self.counts = {"dropped": 0, "flipped": 0, "delayed": 0}
+
+    def run(self):
+        while not self.stop.is_set():
+            try:
+                data, sender = self.sock.recvfrom(2048)
+            except TimeoutError:
+                continue
+            if sender != self.device:
+                self.host = sender
+            to = self.device if sender != self.device else self.host
+            r = self.rng.random()
+            if r < 0.20:
+                self.counts["dropped"] += 1
+                continue
+            if r < 0.25:
+                data = bytearray(data)
+                data[self.rng.randrange(len(data))] ^= 1 << self.rng.randrange(8)
+                self.counts["flipped"] += 1
+            if r > 0.95:
+                self.held.append((data, to))  # sent after the next one: reordered
+                self.counts["delayed"] += 1
+                continue
+            self.sock.sendto(bytes(data), to)
+            while self.held:
+                self.sock.sendto(*self.held.pop())
+
+
+def test_a_lossy_corrupting_link_is_survived_and_counted(emulator):
+    emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL, "--script", "push")
+    relay = LossyRelay(emu.port)
+    relay.start()
+    rc, stdout, err = finish(
+        tchi(
+            "run",
+            "--device",
+            f"udp://127.0.0.1:{relay.port}",
+            "--scene",
+            WALL,
+            "--duration",
+            "2",
+            "--json",
+        )
+    )
+    relay.stop.set()
+    assert rc == 0, err
+    link = last_json(stdout)["link"]
+    assert link["lost"] > 100 and link["corrupt"] > 10 and link["reordered"] > 10
+    assert link["received"] > 1000
+    assert relay.counts["dropped"] > 500
+
+
+def test_emulator_killed_mid_run_drops_to_t_min_and_exits_3(emulator, tmp_path):
+    emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL, "--script", "push")
+    rec = tmp_path / "lost.tchi"
+    run = tchi("run", "--device", emu.uri, "--scene", WALL, "--duration", "10", "--out", str(rec))
+    time.sleep(2.0)
+    emu.proc.kill()
+    killed = time.monotonic()
+    rc, _, err = finish(run)
+    ended = time.monotonic()
+    assert rc == 3
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "link lost" in lines[0] and "t_min" in lines[0]
+    assert ended - killed < 2.0  # ended on its own, long before the 10 s
+    data = read_recording(rec).data
+    live = np.flatnonzero(data["seq"] > 0)
+    after = slice(live[-1] + 1, None)
+    assert len(data["t"][after]) > 0
+    assert np.all(data["t1"][after] == 0.22) and np.all(data["t3"][after] == 0.22)
+    assert data["t"][-1] - data["t"][live[-1]] <= 0.050  # link declared lost within 50 ms
+
+
+def test_host_killed_mid_run_trips_the_emulator_watchdog(emulator):
+    monitor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    monitor.bind(("127.0.0.1", 0))
+    monitor.settimeout(0.5)
+    port = monitor.getsockname()[1]
+    emu = emulator(
+        "--listen",
+        "udp://127.0.0.1:0",
+        "--scene",
+        WALL,
+        "--script",
+        "push",
+        "--monitor",
+        f"udp://127.0.0.1:{port}",
+    )
+    host = tchi("run", "--device", emu.uri, "--scene", WALL, "--duration", "10")
+    time.sleep(1.5)
+    host.kill()
+    host.wait()
+    samples = []
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        try:
+            samples.append(Sample.unpack(decode(monitor.recv(2048)).payload))
+        except TimeoutError:
+            break
+    enabled = [s for s in samples if s.status & Status.ENABLED]
+    tripped = [s for s in samples if s.faults & Fault.WATCHDOG]
+    assert enabled and tripped
+    first = tripped[0]
+    assert 0.020 <= first.command_age_us / 1e6 <= 0.022  # tripped within 20 ms (+1 tick)
+    assert first.applied == pytest.approx((0.22, 0.22, 0.22))
+    assert not first.status & Status.ENABLED
+
+
+def test_emulator_survives_garbage_datagrams(emulator):
+    emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rng = random.Random(3)
+    for k in range(2000):
+        blob = bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 60)))
+        if rng.random() < 0.3:
+            blob = b"TC\x01" + blob  # plausible-looking headers too
+        sock.sendto(blob, ("127.0.0.1", emu.port))
+        if k % 50 == 49:
+            time.sleep(0.005)  # paced, so the kernel does not drop them before the emulator
+    rc, _, err = finish(tchi("run", "--device", emu.uri, "--scene", WALL, "--duration", "0.5"))
+    assert rc == 0, err
+    assert emu.proc.poll() is None
+    out = emu.stop()
+    corrupt = int(out.split(" corrupt")[0].rsplit(" ", 1)[1])
+    assert corrupt >= 1900 and emu.proc.returncode == 0
+
+
+def test_recording_cut_by_sigkill_reads_back(tmp_path):
+    rec = tmp_path / "killed.tchi"
+    run = tchi(
+        "run", "--device", "sim?script=push", "--scene", WALL, "--duration", "30", "--out", str(rec)
+    )
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:  # wait until half a second is on disk
+        if rec.exists() and rec.stat().st_size > 600 * ROW.size:
+            break
+        time.sleep(0.01)
+    seen = read_recording(rec)
+    observed, t_seen = time.monotonic(), float(seen.data["t"][-1])
+    time.sleep(0.5)
+    run.send_signal(signal.SIGKILL)
+    killed = time.monotonic()
+    run.wait()
+    data = read_recording(rec).data
+    assert len(data["t"]) > len(seen)
+    assert np.all(np.diff(data["t"]) > 0)  # whole rows only, in order
+    at_kill = t_seen + (killed - observed)  # the loop had run at least this long
+    assert data["t"][-1] >= at_kill - 0.1
+    assert np.all(data["t1"] >= 0.22)
+
+
+def test_paper_figure_7_reproduced(cli, tmp_path):
+    """scenes/wall.toml, the simulated user moving +y into the wall under force control."""
+    out = tmp_path / "fig7.csv"
+    run = cli(
+        "run",
+        "--device",
+        "sim?script=push",
+        "--scene",
+        WALL,
+        "--mode",
+        "force",
+        "--duration",
+        "3",
+        "--out",
+        str(out),
+    )
+    assert run.rc == 0, run.err
+    rows = list(csv.DictReader(out.open()))
+    col = {
+        k: np.array([float(r[k]) for r in rows])
+        for k in ("t_ms", "x", "y", "z", "fr_x", "fr_y", "fr_z", "t1", "t2", "t3")
+    }
+    assert col["t_ms"][-1] == pytest.approx(3000, abs=2)
+    # Positions (7a): mostly +y with small unintended x/z motion.
+    assert np.ptp(col["y"]) > 0.1 and np.ptp(col["x"]) < 0.01 and np.ptp(col["z"]) < 0.01
+    # Forces (7b): f_y grows steeply negative at the wall, towards the user (feasible).
+    touching = np.array([r["in_contact"] == "1" for r in rows])
+    assert touching.any() and not touching[:1000].any()
+    assert col["fr_y"][touching].min() < -7.0
+    # Tensions (7c): every cable taut, never below 0.22 N.
+    assert min(col["t1"].min(), col["t2"].min(), col["t3"].min()) >= 0.22
+
+
+# ----------------------------------------------------------------------------- servo loop
+
+
+def sim_loop(scene, start, **kwargs):
+    physics = FingerPhysics(
+        scene.geometry, scene.hardware, scene.limits, start, scripted_target("hold", start)
+    )
+    device = SimulatedDevice(scene.geometry, scene.hardware, scene.limits, physics)
+    return ServoLoop(device, scene, realtime=False, **kwargs), physics
+
+
+def test_force_ramps_in_and_never_slams_a_finger_that_starts_inside():
+    scene = load_scene(SCENES / "back.toml")
+    mark = scene.anatomy.landmarks["T6"]
+    skin, normal = np.array(mark["skin"]), np.array(mark["normal"])
+    loop, physics = sim_loop(scene, skin - 0.006 * normal, ramp_s=0.5)
+    loop.pipeline.reset(skin + 0.03 * normal)
+    loop.device.open()
+    stage = dict.fromkeys(("read", "kinematics", "contact", "map", "command", "record"), 0.0)
+    gains, desired = [], []
+    for i in range(1500):
+        if i == 300:  # the student eases off after 0.3 s
+            physics.hold_target(skin - 0.001 * normal)
+        loop._tick(i * 1e-3, stage)
+        gains.append(loop.state.gain)
+        desired.append(np.linalg.norm(loop.state.desired))
+    gains = np.array(gains)
+    assert desired[0] > 3.0 and np.all(gains[:300] == 0.0)  # inside and pushing: no force yet
+    armed = int(np.argmax(gains > 0))
+    assert armed > 300 and desired[armed] < 1.0  # the ramp starts once the force is small
+    assert np.all(np.diff(gains) <= 1e-3 / 0.5 + 1e-12)  # never faster than 1/ramp_s per s
+    assert gains[-1] == 1.0
+    assert np.linalg.norm(loop.state.rendered) > 0.2  # and then the back is felt
+
+
+def test_position_control_guides_the_finger_to_a_landmark():
+    """Cables only pull towards the base: guidance from 1 cm off the skin over T8 to a hover
+    point 6 cm off the skin over T10, through the feasibility filter."""
+    scene = load_scene(SCENES / "back.toml")
+    over = {
+        k: (
+            np.array(scene.anatomy.landmarks[k]["skin"]),
+            np.array(scene.anatomy.landmarks[k]["normal"]),
+        )
+        for k in ("T8", "T10")
+    }
+    start = over["T8"][0] + 0.01 * over["T8"][1]
+    target = over["T10"][0] + 0.06 * over["T10"][1]
+    loop, physics = sim_loop(scene, start, mode="position", target=target, ramp_s=0.1)
+    stats = loop.run(3.0)
+    assert stats.ticks == 3000
+    # The user's hand holds still at the start; the cables pull the finger towards T10.
+    moved = np.linalg.norm(start - target) - np.linalg.norm(physics.x - target)
+    assert moved > 0.015
+    assert loop.state.feasible and np.all(np.array(loop.state.tensions) >= scene.limits.t_min)
+
+
+@pytest.mark.parametrize("mode", ["force", "combined"])
+def test_tensions_stay_in_limits_in_every_mode(mode):
+    scene = load_scene(SCENES / "wall.toml")
+    loop, physics = sim_loop(scene, scene.start, mode=mode)
+    physics.target = scripted_target("push", scene.start, speed=0.1)
+    physics.hold_target(None)
+    loop.device.open()
+    stage = dict.fromkeys(("read", "kinematics", "contact", "map", "command", "record"), 0.0)
+    for i in range(2500):
+        loop._tick(i * 1e-3, stage)
+        t = np.array(loop.state.tensions)
+        assert np.all(t >= scene.limits.t_min) and np.all(t <= scene.limits.t_max)
+        assert np.allclose(physics.applied, t)
+    assert loop.state.in_contact
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--device", "tcp://x"], "device URI"),
+        (["--device", "udp://127.0.0.1"], "HOST:PORT"),
+        (["--device", "sim?script=dance"], "unknown script"),
+        (["--device", "sim?colour=red"], "unknown option"),
+        (["--duration", "-1"], "--duration"),
+        (["--mode", "telepathy"], "mode"),
+        (["--target", "1,2"], "--target"),
+        (["--device", "serial:///dev/nonexistent-tty"], "cannot open"),
+        (["--device", "udp://127.0.0.1:9"], "no answer"),
+    ],
+)
+def test_run_bad_arguments(cli, args, needle):
+    run = cli("run", "--scene", WALL, "--duration", "0.2", *args)
+    assert run.rc == 2, run.out + run.err
+    assert needle in run.err and len(run.err.strip().splitlines()) == 1
+    assert "Traceback" not in run.err
+
+
+def test_emulate_bad_arguments(cli):
+    run = cli("emulate", "--listen", "tcp://nowhere")
+    assert run.rc == 2 and "--listen" in run.err
+
+
+def test_replay_plays_a_recording_back(cli, tmp_path):
+    rec = tmp_path / "push.tchi"
+    assert (
+        cli(
+            "run",
+            "--device",
+            "sim?script=push",
+            "--scene",
+            WALL,
+            "--duration",
+            "1",
+            "--out",
+            str(rec),
+        ).rc
+        == 0
+    )
+    out = tmp_path / "replay.csv"
+    run = cli(
+        "run", "--device", f"replay://{rec}", "--scene", WALL, "--duration", "1", "--out", str(out)
+    )
+    assert run.rc == 0, run.err
+    original = read_recording(rec).data
+    rows = list(csv.DictReader(out.open()))
+    y = np.array([float(r["y"]) for r in rows])
+    assert y[-1] == pytest.approx(original["y"][-1], abs=2e-4)
+
+
+def test_protocol_document_matches_the_code():
+    import re
+
+    from tchi_web.devices import protocol
+
+    text = (ROOT / "docs" / "protocol.md").read_text()
+    assert f"SAMPLE payload ({protocol._SAMPLE.size} bytes)" in text
+    assert f"COMMAND payload ({protocol._COMMAND.size} bytes)" in text
+    assert protocol.HEADER.size == 18 and "| 18+n | 4 | CRC-32 |" in text
+    for message in protocol.MessageType:
+        assert re.search(rf"\| {message.value} \| {message.name} \|", text), message.name
+    for flag in protocol.Fault:
+        if flag:
+            assert f"bit {flag.value.bit_length() - 1} {flag.name}" in text
