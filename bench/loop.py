@@ -24,10 +24,22 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def run(scene_name: str, script: str, seconds: float) -> None:
     emulator = subprocess.Popen(
-        [sys.executable, "-m", "tchi_web", "emulate", "--listen", "udp://127.0.0.1:0",
-         "--scene", str(SCENES / scene_name), "--script", script],
-        stdout=subprocess.PIPE, text=True, cwd=ROOT,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "tchi_web",
+            "emulate",
+            "--listen",
+            "udp://127.0.0.1:0",
+            "--scene",
+            str(SCENES / scene_name),
+            "--script",
+            script,
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     try:
         uri = emulator.stdout.readline().strip().removeprefix("listening on ")
         scene = load_scene(SCENES / scene_name)

@@ -499,12 +499,74 @@ def _emulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve",
+        help="serve the browser app (the default scene with a simulated fingertip)",
+        description="Start the servo loop and a viser server that shows the TCHI, its forces "
+        "and the scene live in the browser.",
+    )
+    p.add_argument("--scene", default=None, help="scene file (default scenes/back.toml)")
+    p.add_argument("--device", default="sim", help="device URI (default sim)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    p.add_argument(
+        "--instructor-token",
+        default=None,
+        help="token that unlocks the instructor role (default: random, printed)",
+    )
+    p.add_argument("--mode", choices=("force", "position", "combined"), default="force")
+    p.set_defaults(run=_serve)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from tchi_web.app.server import TchiApp
+
+    if not 0 < args.port < 65536:
+        raise UsageError(f"tchi-web serve: --port must be 1-65535, got {args.port}")
+    try:
+        app = TchiApp(
+            _scene_path(args.scene),
+            device=args.device,
+            host=args.host,
+            port=args.port,
+            instructor_token=args.instructor_token,
+            mode=args.mode,
+        )
+    except OSError as exc:
+        raise UsageError(
+            f"tchi-web serve: cannot serve on {args.host}:{args.port} ({exc})"
+        ) from None
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    app.start()
+    print(f"tchi-web serving {app.scene.title} at {app.url}", flush=True)
+    print(f"instructor token: {app.token}", flush=True)
+    while not done.wait(0.2):
+        if app.loop.stats.link_lost:
+            print(
+                f"tchi-web serve: device link lost ({app.loop.stats.message}); cables "
+                "commanded to t_min",
+                file=sys.stderr,
+            )
+            app.stop()
+            return 3
+    app.stop()
+    print("stopped: cables at t_min", flush=True)
+    return 0
+
+
 _COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _solve_parser,
     _inspect_parser,
     _simulate_parser,
     _run_parser,
     _emulate_parser,
+    _serve_parser,
 ]
 
 

@@ -69,8 +69,14 @@ def test_no_pop_through_the_bare_spine_as_a_rigid_mesh(back_scene):
     """
     spine = back_scene.anatomy.spine
     index = MeshIndex(spine.vertices, spine.faces)
-    renderer = ProxyMesh("spine", index, stiffness=500.0, max_force=100.0, shading=False,
-                         friction=Friction(static=0.5, dynamic=0.4))  # fmt: skip
+    renderer = ProxyMesh(
+        "spine",
+        index,
+        stiffness=500.0,
+        max_force=100.0,
+        shading=False,
+        friction=Friction(static=0.5, dynamic=0.4),
+    )
     tip = np.array(back_scene.anatomy.landmarks["T8"]["bone"])
     normal = index.vertex_normals[np.argmin(np.linalg.norm(index.vertices - tip, axis=1))]
     renderer.reset(tuple(tip + 0.02 * normal))
@@ -87,8 +93,9 @@ def test_no_pop_through_the_bare_spine_as_a_rigid_mesh(back_scene):
 def test_no_pop_through_a_thin_plate():
     plate = trimesh.creation.box(extents=(0.1, 0.004, 0.1))  # 4 mm thick
     plate.apply_translation((-0.3, 0.4, -0.3))
-    renderer = ProxyMesh("plate", MeshIndex(plate.vertices, plate.faces), stiffness=800.0,
-                         max_force=100.0)  # fmt: skip
+    renderer = ProxyMesh(
+        "plate", MeshIndex(plate.vertices, plate.faces), stiffness=800.0, max_force=100.0
+    )
     renderer.reset((-0.3, 0.35, -0.3))
     for y in np.arange(0.35, 0.428, 1e-4):  # 30 mm past the front face at y = 0.398
         c = renderer.step((-0.3, y, -0.3))
@@ -140,8 +147,13 @@ def flat_mesh(size=0.2, n=10):
 
 def test_friction_sticks_then_slips():
     mesh = flat_mesh()
-    renderer = ProxyMesh("plate", MeshIndex(mesh.vertices, mesh.faces), stiffness=800.0,
-                         friction=Friction(static=0.5, dynamic=0.3), shading=False)  # fmt: skip
+    renderer = ProxyMesh(
+        "plate",
+        MeshIndex(mesh.vertices, mesh.faces),
+        stiffness=800.0,
+        friction=Friction(static=0.5, dynamic=0.3),
+        shading=False,
+    )
     renderer.reset((0.0, 0.38, 0.0))
     renderer.step((0.0, 0.39, 0.0))
     pressed = renderer.step((0.0, 0.405, 0.0))  # 5 mm in: normal force 4 N
@@ -168,8 +180,9 @@ def test_force_shading_smooths_a_coarse_sphere():
     centre = np.array([-0.3, 0.45, -0.3])
     results = {}
     for shading in (False, True):
-        renderer = ProxyMesh("ball", MeshIndex(sphere.vertices, sphere.faces), stiffness=800.0,
-                             shading=shading)  # fmt: skip
+        renderer = ProxyMesh(
+            "ball", MeshIndex(sphere.vertices, sphere.faces), stiffness=800.0, shading=shading
+        )
         angles = np.linspace(0, 2 * np.pi, 2000)
         ring = [centre + 0.042 * np.array([np.cos(a), np.sin(a), 0.0]) for a in angles]
         renderer.reset(tuple(centre + 0.08 * np.array([1.0, 0.0, 0.0])))
@@ -243,8 +256,9 @@ def test_tensions_always_within_limits_along_random_paths(name):
         step = pipeline.step(i * 1e-3, x)
         t = np.array(step.tensions)
         assert np.all(t >= scene.limits.t_min) and np.all(t <= scene.limits.t_max)
-        np.testing.assert_allclose(statics_jacobian(scene.geometry, x) @ t, step.rendered,
-                                   atol=1e-9)  # fmt: skip
+        np.testing.assert_allclose(
+            statics_jacobian(scene.geometry, x) @ t, step.rendered, atol=1e-9
+        )
         if step.feasible:
             np.testing.assert_allclose(step.rendered, step.desired, atol=1e-9)
 
@@ -257,11 +271,17 @@ def test_proxy_matches_exact_closest_points(back_scene):
     rng = np.random.default_rng(0)
     # Away from the open border of the skin patch, where a pressed proxy slides off the edge.
     border = np.unique(skin.faces[np.any(np.array(renderer.index.neighbours) < 0, axis=1)])
-    far = np.min(np.linalg.norm(skin.vertices[:, None] - skin.vertices[border][None, ::7], axis=2),
-                 axis=1) > 0.01  # fmt: skip
+    far = (
+        np.min(
+            np.linalg.norm(skin.vertices[:, None] - skin.vertices[border][None, ::7], axis=2),
+            axis=1,
+        )
+        > 0.01
+    )
     vertices = skin.vertices[rng.choice(np.flatnonzero(far), 60, replace=False)]
-    normals = renderer.index.vertex_normals[[np.argmin(np.linalg.norm(skin.vertices - v, axis=1))
-                                             for v in vertices]]  # fmt: skip
+    normals = renderer.index.vertex_normals[
+        [np.argmin(np.linalg.norm(skin.vertices - v, axis=1)) for v in vertices]
+    ]
     points = []
     for v, n in zip(vertices, normals, strict=True):
         renderer.reset(tuple(v + 0.02 * n))

@@ -16,8 +16,12 @@ WALL = (SCENES / "wall.toml").read_text()
 @pytest.mark.parametrize("path", sorted(SCENES.glob("*.toml")), ids=lambda p: p.name)
 def test_every_bundled_scene_loads(path):
     scene = load_scene(path)
-    assert scene.objects and scene.start[1] > 0
-    assert scene.limits.t_min == pytest.approx(0.22)
+    assert scene.start[1] > 0
+    if scene.demo_force is None:
+        assert scene.objects and scene.limits.t_min == pytest.approx(0.22)
+    else:  # the paper's examples: free space, no minimum tension, the paper's pose
+        assert not scene.objects and scene.limits.t_min == 0.0 and scene.caption
+        assert scene.start == pytest.approx([-0.525, 0.27469, -0.094444], abs=1e-5)
 
 
 def write(tmp_path, text, name="scene.toml"):
@@ -43,7 +47,7 @@ def write(tmp_path, text, name="scene.toml"):
         (WALL.replace("[0.0, 0.40, 0.0]", "[0.0, nan, 0.0]"), "must be finite"),
         (WALL.replace("start = [-0.35, 0.30, -0.30]", "start = [0, -0.1, 0]"), "y > 0"),
         (WALL.replace("start = [-0.35, 0.30, -0.30]", 'start = "T6"'), "unknown landmark"),
-        ('title = "x"\n', "at least one object"),
+        ("[fingertip]\nlengths = [0.1, 0.1, 0.1]\n", "fingertip.lengths: cable lengths"),
         ("title = [\n", "not valid TOML"),
         (WALL + '\n[[compliance]]\nsite = "T6 left"\nfactor = 2\n', "no back"),
     ],
@@ -163,8 +167,15 @@ def test_simulate_writes_every_row(cli, tmp_path):
     rows = np.column_stack([t, np.full_like(t, -0.35), 0.36 + 0.06 * t, np.full_like(t, -0.3)])
     np.savetxt(traj, rows, delimiter=",", header="t,x,y,z", comments="", fmt="%.6f")
     out = tmp_path / "out.csv"
-    run = cli("simulate", "--scene", str(SCENES / "wall.toml"), "--trajectory", str(traj),
-              "--out", str(out))  # fmt: skip
+    run = cli(
+        "simulate",
+        "--scene",
+        str(SCENES / "wall.toml"),
+        "--trajectory",
+        str(traj),
+        "--out",
+        str(out),
+    )
     assert run.rc == 0, run.err
     with out.open() as f:
         table = list(csv.DictReader(f))
@@ -193,7 +204,14 @@ def test_simulate_writes_every_row(cli, tmp_path):
 def test_simulate_bad_trajectory_names_the_line(cli, tmp_path, content, needle):
     traj = tmp_path / "bad.csv"
     traj.write_text(content)
-    run = cli("simulate", "--scene", str(SCENES / "wall.toml"), "--trajectory", str(traj),
-              "--out", str(tmp_path / "o.csv"))  # fmt: skip
+    run = cli(
+        "simulate",
+        "--scene",
+        str(SCENES / "wall.toml"),
+        "--trajectory",
+        str(traj),
+        "--out",
+        str(tmp_path / "o.csv"),
+    )
     assert run.rc == 2 and needle in run.err and len(run.err.strip().splitlines()) == 1
     assert "Traceback" not in run.err

@@ -135,8 +135,11 @@ def _nearest(
     g23 = u2x * u3x + u2y * u3y + u2z * u3z
     G = ((1.0, g12, g13), (g12, 1.0, g23), (g13, g23, 1.0))
     fx, fy, fz = f
-    b = (u1x * fx + u1y * fy + u1z * fz, u2x * fx + u2y * fy + u2z * fz,
-         u3x * fx + u3y * fy + u3z * fz)  # fmt: skip
+    b = (
+        u1x * fx + u1y * fy + u1z * fz,
+        u2x * fx + u2y * fy + u2z * fz,
+        u3x * fx + u3y * fy + u3z * fz,
+    )
     tol = 1e-12 * (1.0 + abs(b[0]) + abs(b[1]) + abs(b[2]) + hi)
 
     # First guess: the violated cables held at the bound they cross.

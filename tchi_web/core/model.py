@@ -151,11 +151,19 @@ def pose_frame(geometry: Geometry, x: float, y: float, z: float) -> tuple[float,
     L2 = math.sqrt(x * x + r2 + z * z)
     L3 = math.sqrt(x * x + r2 + d3z * d3z)
     return (
-        L1, L2, L3,
-        d1x / L1, -y / L1, -z / L1,
-        -x / L2, -y / L2, -z / L2,
-        -x / L3, -y / L3, d3z / L3,
-    )  # fmt: skip
+        L1,
+        L2,
+        L3,
+        d1x / L1,
+        -y / L1,
+        -z / L1,
+        -x / L2,
+        -y / L2,
+        -z / L2,
+        -x / L3,
+        -y / L3,
+        d3z / L3,
+    )
 
 
 def tensions_closed_form(

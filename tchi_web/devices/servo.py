@@ -209,6 +209,8 @@ class ServoLoop:
         self._gain = 0.0
         self._armed = False
         self._last_x: tuple[float, float, float] | None = None
+        self._starts = np.zeros(1 << 16)  # ring of tick start times, s (perf_counter)
+        self._n_starts = 0
 
     # -------------------------------------------------------------- control
     def set_target(self, position: Sequence[float]) -> None:
@@ -265,6 +267,8 @@ class ServoLoop:
                     self._wait(deadline)
                 start = clock()
                 starts.append(start)
+                self._starts[self._n_starts & 0xFFFF] = start
+                self._n_starts += 1
                 self._tick(start - t0, stage_sum)
                 stats.ticks += 1
                 deadline += self.period
@@ -283,6 +287,13 @@ class ServoLoop:
                 self.recorder.flush()
         self._summarise(starts, stage_sum)
         return stats
+
+    def recent_periods(self, seconds: float) -> np.ndarray:
+        """Periods between the tick starts of the last ``seconds`` (at most 65,535), s."""
+        n = min(self._n_starts, len(self._starts), int(seconds / self.period) + 1)
+        end = self._n_starts
+        idx = np.arange(end - n, end) & 0xFFFF
+        return np.diff(self._starts[idx])
 
     def _wait(self, deadline: float) -> None:
         """Sleep to 0.6 ms before the deadline, then spin: OS sleeps overshoot by 0.1-1 ms.

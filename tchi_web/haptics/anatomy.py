@@ -115,10 +115,15 @@ class _Frame:
         self.e_s, self.e_w, self.e_d = e_s, e_in, np.array([0.0, 1.0, 0.0])
 
     def to_device(self, s, w, depth) -> np.ndarray:
-        s, w, depth = np.broadcast_arrays(np.asarray(s, float), np.asarray(w, float),
-                                          np.asarray(depth, float))  # fmt: skip
-        return (self.origin + s[..., None] * self.e_s + w[..., None] * self.e_w
-                + depth[..., None] * self.e_d)  # fmt: skip
+        s, w, depth = np.broadcast_arrays(
+            np.asarray(s, float), np.asarray(w, float), np.asarray(depth, float)
+        )
+        return (
+            self.origin
+            + s[..., None] * self.e_s
+            + w[..., None] * self.e_w
+            + depth[..., None] * self.e_d
+        )
 
 
 def _gauss(x, centre, width):
@@ -195,12 +200,24 @@ def _vertebra(p, frame, s_k, index, tip_target_depth, skin_d):
         direction /= np.linalg.norm(direction)
         centre_tp = lamina + 0.5 * span * direction - 0.003 * e_s
         third = np.cross(direction, e_s)
-        parts.append(_ellipsoid(centre_tp, np.column_stack([direction, e_s, third]),
-                                np.array([0.5 * span, 0.0045, 0.0045]), 3))  # fmt: skip
+        parts.append(
+            _ellipsoid(
+                centre_tp,
+                np.column_stack([direction, e_s, third]),
+                np.array([0.5 * span, 0.0045, 0.0045]),
+                3,
+            )
+        )
     body_r = 0.013 + 0.010 * t
     body = frame.to_device(root_s, 0.0, root_d + 0.012 + body_r)
-    parts.append(_ellipsoid(body, np.column_stack([e_s, e_w, e_d]),
-                            np.array([0.007 + 0.006 * t, body_r * 1.15, body_r]), 3))  # fmt: skip
+    parts.append(
+        _ellipsoid(
+            body,
+            np.column_stack([e_s, e_w, e_d]),
+            np.array([0.007 + 0.006 * t, body_r * 1.15, body_r]),
+            3,
+        )
+    )
     return parts, tip
 
 
@@ -241,13 +258,20 @@ def generate_back(parameters: BackParameters | None = None) -> Anatomy:
         rel = tip - frame.origin
         s0, w0 = float(rel @ frame.e_s), float(rel @ frame.e_w)
         # The skin point above the tip: closest point of the skin surface, by a local search.
-        ss, ww = np.meshgrid(np.linspace(s0 - 0.012, s0 + 0.012, 121),
-                             np.linspace(w0 - 0.006, w0 + 0.006, 61), indexing="ij")  # fmt: skip
+        ss, ww = np.meshgrid(
+            np.linspace(s0 - 0.012, s0 + 0.012, 121),
+            np.linspace(w0 - 0.006, w0 + 0.006, 61),
+            indexing="ij",
+        )
         pts = _skin_point(p, frame, ss, ww, levels)
         i = np.unravel_index(np.argmin(np.linalg.norm(pts - tip, axis=-1)), ss.shape)
         normal = _skin_normal(p, frame, ss[i], ww[i], levels)
-        landmarks[label] = {"bone": tip.tolist(), "skin": pts[i].tolist(),
-                            "normal": normal.tolist(), "s": float(levels[k])}  # fmt: skip
+        landmarks[label] = {
+            "bone": tip.tolist(),
+            "skin": pts[i].tolist(),
+            "normal": normal.tolist(),
+            "s": float(levels[k]),
+        }
     sites = {}
     for label in CANDIDATE_LEVELS:
         s_k = landmarks[label]["s"]
@@ -275,14 +299,17 @@ def _bone_distance(points: np.ndarray, bone: np.ndarray, cap: float) -> np.ndarr
     keys, bone = keys[order], bone[order]
     buckets: dict[tuple[int, ...], np.ndarray] = {}
     bounds = np.flatnonzero(np.any(np.diff(keys, axis=0) != 0, axis=1)) + 1
-    for chunk, key in zip(np.split(bone, bounds), keys[np.concatenate([[0], bounds])],
-                          strict=True):  # fmt: skip
+    for chunk, key in zip(np.split(bone, bounds), keys[np.concatenate([[0], bounds])], strict=True):
         buckets[tuple(key.tolist())] = chunk
     point_keys = np.floor(points / cell).astype(np.int64)
     for key in {tuple(k) for k in point_keys.tolist()}:
-        near = [buckets[(key[0] + i, key[1] + j, key[2] + k)]
-                for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
-                if (key[0] + i, key[1] + j, key[2] + k) in buckets]  # fmt: skip
+        near = [
+            buckets[(key[0] + i, key[1] + j, key[2] + k)]
+            for i in (-1, 0, 1)
+            for j in (-1, 0, 1)
+            for k in (-1, 0, 1)
+            if (key[0] + i, key[1] + j, key[2] + k) in buckets
+        ]
         if not near:
             continue
         candidates = np.concatenate(near)
@@ -315,8 +342,9 @@ def load_back(directory: Path = ASSETS) -> Anatomy:
     skin = trimesh.load(directory / "back_skin.ply", process=False)
     spine = trimesh.load(directory / "spine.ply", process=False)
     tissue = np.load(directory / "back_tissue.npy").astype(np.float64)
-    return Anatomy(skin, spine, tissue, meta["landmarks"], meta["sites"],
-                   BackParameters(**meta["parameters"]))  # fmt: skip
+    return Anatomy(
+        skin, spine, tissue, meta["landmarks"], meta["sites"], BackParameters(**meta["parameters"])
+    )
 
 
 def main() -> None:
@@ -325,8 +353,10 @@ def main() -> None:
     args = parser.parse_args()
     anatomy = generate_back()
     write_back(anatomy, args.out)
-    print(f"skin {len(anatomy.skin.faces)} triangles, spine {len(anatomy.spine.faces)} triangles "
-          f"-> {args.out}")  # fmt: skip
+    print(
+        f"skin {len(anatomy.skin.faces)} triangles, spine {len(anatomy.spine.faces)} triangles "
+        f"-> {args.out}"
+    )
 
 
 if __name__ == "__main__":

@@ -122,11 +122,16 @@ class MeshIndex:
         d2 = (g11[:, None] * e2 - g12[:, None] * e1) / det[:, None]
         d1[~good] = 0.0
         d2[~good] = 0.0
-        packed = np.column_stack([
-            normals, np.einsum("ij,ij->i", normals, v0),
-            d1, np.einsum("ij,ij->i", d1, v0),
-            d2, np.einsum("ij,ij->i", d2, v0),
-        ])  # fmt: skip
+        packed = np.column_stack(
+            [
+                normals,
+                np.einsum("ij,ij->i", normals, v0),
+                d1,
+                np.einsum("ij,ij->i", d1, v0),
+                d2,
+                np.einsum("ij,ij->i", d2, v0),
+            ]
+        )
         packed[~good, 3] = math.inf  # degenerate faces can never be crossed
         self._planes4 = np.column_stack([normals, -packed[:, 3]])  # n·q - o = [n, -o]·[q, 1]
         self.face_data: list[list[float]] = packed.tolist()
@@ -268,8 +273,15 @@ class MeshIndex:
         j1 = math.floor((hi[1] - o[1]) / c)
         k1 = math.floor((hi[2] - o[2]) / c)
         last = self._last_range
-        if last is not None and last[0] <= i0 and last[1] <= j0 and last[2] <= k0 and \
-                i1 <= last[3] and j1 <= last[4] and k1 <= last[5]:  # fmt: skip
+        if (
+            last is not None
+            and last[0] <= i0
+            and last[1] <= j0
+            and last[2] <= k0
+            and i1 <= last[3]
+            and j1 <= last[4]
+            and k1 <= last[5]
+        ):
             return self._last_ids  # a superset of candidates is as good
         key = (i0, j0, k0, i1, j1, k1)
         grid = self._grid

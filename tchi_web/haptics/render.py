@@ -109,8 +109,13 @@ class Tissue:
     skin_layer: float = 0.002
 
     def __post_init__(self) -> None:
-        for name in ("skin_stiffness", "nonlinearity", "bone_stiffness", "bone_margin",
-                     "skin_layer"):  # fmt: skip
+        for name in (
+            "skin_stiffness",
+            "nonlinearity",
+            "bone_stiffness",
+            "bone_margin",
+            "skin_layer",
+        ):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0 or (name == "bone_margin" and value == 0):
                 raise ValueError(f"tissue {name} must be a finite number > 0, got {value}")
@@ -222,8 +227,11 @@ def _project_equalities(x: Vec, planes: list[tuple[Vec, float]]) -> Vec | None:
             return None
         a1 = (r[0] - c * r[1]) / det
         a2 = (r[1] - c * r[0]) / det
-        return (x[0] + a1 * n1[0] + a2 * n2[0], x[1] + a1 * n1[1] + a2 * n2[1],
-                x[2] + a1 * n1[2] + a2 * n2[2])  # fmt: skip
+        return (
+            x[0] + a1 * n1[0] + a2 * n2[0],
+            x[1] + a1 * n1[1] + a2 * n2[1],
+            x[2] + a1 * n1[2] + a2 * n2[2],
+        )
     (a, oa), (b, ob), (c, oc) = planes
     # The point where three planes meet (Cramer's rule): q = (oa b×c + ob c×a + oc a×b) / det.
     bc = (b[1] * c[2] - b[2] * c[1], b[2] * c[0] - b[0] * c[2], b[0] * c[1] - b[1] * c[0])
@@ -536,8 +544,9 @@ class PlaneWall:
         vn = v[0] * n[0] + v[1] * n[1] + v[2] * n[2]
         magnitude = max(self.ramp(depth) - self.damping * vn, 0.0)
         proxy = (x[0] + depth * n[0], x[1] + depth * n[1], x[2] + depth * n[2])
-        return Contact((magnitude * n[0], magnitude * n[1], magnitude * n[2]), proxy, True, depth,
-                       "surface")  # fmt: skip
+        return Contact(
+            (magnitude * n[0], magnitude * n[1], magnitude * n[2]), proxy, True, depth, "surface"
+        )
 
 
 @dataclass(kw_only=True)

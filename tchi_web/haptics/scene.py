@@ -31,6 +31,7 @@ from tchi_web.core import (
     Strategy,
     TensionLimits,
     feasible_forces,
+    forward_kinematics,
     map_force,
 )
 from tchi_web.haptics.anatomy import ASSETS, Anatomy, load_back
@@ -98,6 +99,8 @@ class Scene:
     regions: list[Region]
     show_regions: bool
     anatomy: Anatomy | None = None
+    demo_force: np.ndarray | None = None
+    caption: str = ""
 
     @property
     def triangles(self) -> int:
@@ -201,17 +204,51 @@ class HapticPipeline:
             mapped = map_force(self.scene.geometry, x, desired, limits, self.scene.strategy)
         except SingularPoseError:  # on the base plane nothing can be rendered: keep cables taut
             t_min = limits.t_min
-            return HapticStep(t, x, x, desired, (0.0, 0.0, 0.0), (t_min, t_min, t_min), False,
-                              deepest is not None, 0.0, name, "", (1, 2, 3))  # fmt: skip
+            return HapticStep(
+                t,
+                x,
+                x,
+                desired,
+                (0.0, 0.0, 0.0),
+                (t_min, t_min, t_min),
+                False,
+                deepest is not None,
+                0.0,
+                name,
+                "",
+                (1, 2, 3),
+            )
         r = mapped.force.tolist()
         tensions = mapped.tensions.tolist()
         if deepest is None:
-            return HapticStep(t, x, x, desired, (r[0], r[1], r[2]),
-                              (tensions[0], tensions[1], tensions[2]), mapped.feasible, False,
-                              0.0, "", "", mapped.saturated)  # fmt: skip
-        return HapticStep(t, x, deepest.proxy, desired, (r[0], r[1], r[2]),
-                          (tensions[0], tensions[1], tensions[2]), mapped.feasible, True,
-                          deepest.depth, name, deepest.layer, mapped.saturated)  # fmt: skip
+            return HapticStep(
+                t,
+                x,
+                x,
+                desired,
+                (r[0], r[1], r[2]),
+                (tensions[0], tensions[1], tensions[2]),
+                mapped.feasible,
+                False,
+                0.0,
+                "",
+                "",
+                mapped.saturated,
+            )
+        return HapticStep(
+            t,
+            x,
+            deepest.proxy,
+            desired,
+            (r[0], r[1], r[2]),
+            (tensions[0], tensions[1], tensions[2]),
+            mapped.feasible,
+            True,
+            deepest.depth,
+            name,
+            deepest.layer,
+            mapped.saturated,
+        )
 
 
 # ----------------------------------------------------------------------------- loading
@@ -239,8 +276,15 @@ class _Table:
             return default
         return self.data[key]
 
-    def number(self, key: str, default: Any = None, *, low: float | None = None,
-               high: float | None = None, positive: bool = False) -> float:  # fmt: skip
+    def number(
+        self,
+        key: str,
+        default: Any = None,
+        *,
+        low: float | None = None,
+        high: float | None = None,
+        positive: bool = False,
+    ) -> float:
         value = self._get(key, default)
         if isinstance(value, bool) or not isinstance(value, int | float):
             self.fail(key, f"must be a number, got {value!r}")
@@ -328,9 +372,11 @@ def _ramp(table: _Table) -> Ramp:
         ramp.fail("coefficients", f"must be a list of numbers, got {coefficients!r}")
     max_force = ramp.number("max_force", Ramp().max_force, positive=True)
     ramp.done()
-    return _checked(ramp, "coefficients",
-                    lambda: Ramp(coefficients=tuple(float(c) for c in coefficients),
-                                 max_force=max_force))  # fmt: skip
+    return _checked(
+        ramp,
+        "coefficients",
+        lambda: Ramp(coefficients=tuple(float(c) for c in coefficients), max_force=max_force),
+    )
 
 
 def _friction(table: _Table, default: Friction) -> Friction:
@@ -363,8 +409,10 @@ def load_scene(path: str | Path) -> Scene:
     title = root.text("title", path.stem)
 
     device = root.table("device")
-    geometry = Geometry(lx=device.number("lx", 0.8, positive=True, high=10.0),
-                        lz=device.number("lz", 0.9, positive=True, high=10.0))  # fmt: skip
+    geometry = Geometry(
+        lx=device.number("lx", 0.8, positive=True, high=10.0),
+        lz=device.number("lz", 0.9, positive=True, high=10.0),
+    )
     device.done()
 
     hw_table = root.table("hardware")
@@ -402,14 +450,20 @@ def load_scene(path: str | Path) -> Scene:
 
     tissue_table = root.table("tissue")
     defaults = Tissue()
-    tissue = _checked(tissue_table, "", lambda: Tissue(
-        skin_stiffness=tissue_table.number("skin_stiffness", defaults.skin_stiffness,
-                                           positive=True),
-        nonlinearity=tissue_table.number("nonlinearity", defaults.nonlinearity, low=0.0),
-        bone_stiffness=tissue_table.number("bone_stiffness", defaults.bone_stiffness,
-                                           positive=True),
-        bone_margin=tissue_table.number("bone_margin", defaults.bone_margin, positive=True),
-    ))  # fmt: skip
+    tissue = _checked(
+        tissue_table,
+        "",
+        lambda: Tissue(
+            skin_stiffness=tissue_table.number(
+                "skin_stiffness", defaults.skin_stiffness, positive=True
+            ),
+            nonlinearity=tissue_table.number("nonlinearity", defaults.nonlinearity, low=0.0),
+            bone_stiffness=tissue_table.number(
+                "bone_stiffness", defaults.bone_stiffness, positive=True
+            ),
+            bone_margin=tissue_table.number("bone_margin", defaults.bone_margin, positive=True),
+        ),
+    )
     tissue_table.done()
 
     anatomy: Anatomy | None = None
@@ -429,11 +483,20 @@ def load_scene(path: str | Path) -> Scene:
                     table.fail("type", "a scene has at most one back")
                 anatomy = load_back(ASSETS)
                 index = MeshIndex(anatomy.skin.vertices, anatomy.skin.faces)
-                renderer = ProxyMesh(name, index, stiffness=obj_stiffness, damping=obj_damping,
-                                     friction=obj_friction, shading=shading, max_force=max_force,
-                                     tissue=tissue, bone_depth=anatomy.tissue_depth)  # fmt: skip
-                objects.append(SceneObject(name, kind, renderer, anatomy.skin,
-                                           {"spine": anatomy.spine}))  # fmt: skip
+                renderer = ProxyMesh(
+                    name,
+                    index,
+                    stiffness=obj_stiffness,
+                    damping=obj_damping,
+                    friction=obj_friction,
+                    shading=shading,
+                    max_force=max_force,
+                    tissue=tissue,
+                    bone_depth=anatomy.tissue_depth,
+                )
+                objects.append(
+                    SceneObject(name, kind, renderer, anatomy.skin, {"spine": anatomy.spine})
+                )
             else:
                 rel = table.text("path", _REQUIRED)
                 scale = table.number("scale", 1.0, positive=True)
@@ -445,17 +508,24 @@ def load_scene(path: str | Path) -> Scene:
                     table.fail("path", str(exc))
                 mesh.apply_translation(offset)
                 index = MeshIndex(mesh.vertices, mesh.faces)
-                renderer = ProxyMesh(name, index, stiffness=obj_stiffness, damping=obj_damping,
-                                     friction=obj_friction, shading=shading,
-                                     max_force=max_force)  # fmt: skip
+                renderer = ProxyMesh(
+                    name,
+                    index,
+                    stiffness=obj_stiffness,
+                    damping=obj_damping,
+                    friction=obj_friction,
+                    shading=shading,
+                    max_force=max_force,
+                )
                 objects.append(SceneObject(name, kind, renderer, mesh))
         else:
             ramp = _ramp(table)
             point = table.vector("point", _REQUIRED)
             if kind == "plane":
                 normal = table.vector("normal", _REQUIRED, unit=True)
-                renderer = PlaneWall(name=name, point=point, normal=normal, ramp=ramp,
-                                     damping=obj_damping)  # fmt: skip
+                renderer = PlaneWall(
+                    name=name, point=point, normal=normal, ramp=ramp, damping=obj_damping
+                )
             else:
                 normals = table.raw("normals", _REQUIRED)
                 if not isinstance(normals, list) or len(normals) != 2:
@@ -464,16 +534,23 @@ def load_scene(path: str | Path) -> Scene:
                 for i, n in enumerate(normals):
                     sub = _Table(file, f"{table.where}.normals", {str(i): n})
                     unit = sub.vector(str(i), unit=True)
-                    walls.append(PlaneWall(name=f"{name}[{i}]", point=point, normal=unit,
-                                           ramp=ramp, damping=obj_damping))  # fmt: skip
-                if abs(sum(a * b for a, b in zip(walls[0].normal, walls[1].normal,
-                                                 strict=True))) > 0.999:  # fmt: skip
+                    walls.append(
+                        PlaneWall(
+                            name=f"{name}[{i}]",
+                            point=point,
+                            normal=unit,
+                            ramp=ramp,
+                            damping=obj_damping,
+                        )
+                    )
+                if (
+                    abs(sum(a * b for a, b in zip(walls[0].normal, walls[1].normal, strict=True)))
+                    > 0.999
+                ):
                     table.fail("normals", "the two walls of a corner must not be parallel")
                 renderer = Corner(name=name, walls=(walls[0], walls[1]))
             objects.append(SceneObject(name, kind, renderer))
         table.done()
-    if not objects:
-        root.fail("objects", "a scene needs at least one object ([[objects]])")
 
     regions = []
     for table in root.tables("compliance"):
@@ -492,8 +569,14 @@ def load_scene(path: str | Path) -> Scene:
         radius = table.number("radius", 0.02, positive=True, high=0.5)
         factor = table.number("factor", _REQUIRED, positive=True, high=100.0)
         table.done()
-        regions.append(Region(centre=centre, radius=radius, factor=factor,
-                              name=str(site or f"region {len(regions) + 1}")))  # fmt: skip
+        regions.append(
+            Region(
+                centre=centre,
+                radius=radius,
+                factor=factor,
+                name=str(site or f"region {len(regions) + 1}"),
+            )
+        )
     for obj in objects:
         if obj.kind == "back":
             obj.renderer.regions = tuple(regions)  # type: ignore[union-attr]
@@ -502,12 +585,22 @@ def load_scene(path: str | Path) -> Scene:
 
     fingertip = root.table("fingertip")
     start_value = fingertip.raw("start", None)
+    if "lengths" in fingertip.data:
+        if start_value is not None:
+            fingertip.fail("lengths", "give either start or lengths, not both")
+        lengths = fingertip.vector("lengths")
+        try:
+            start_value = forward_kinematics(geometry, lengths).tolist()
+        except ValueError as exc:
+            fingertip.fail("lengths", str(exc))
     if isinstance(start_value, str):
         if anatomy is None or start_value not in {**anatomy.landmarks, **anatomy.sites}:
             fingertip.fail("start", f"unknown landmark {start_value!r}")
         mark = {**anatomy.landmarks, **anatomy.sites}[start_value]
         clearance = fingertip.number("clearance", 0.03, low=0.0, high=0.3)
         start = np.asarray(mark["skin"]) + clearance * np.asarray(mark["normal"])
+    elif start_value is not None and "lengths" in fingertip.data:
+        start = np.asarray(start_value)
     else:
         start = np.asarray(fingertip.vector("start", (-0.3, 0.25, -0.3)))
         fingertip.used.add("clearance")
@@ -515,7 +608,24 @@ def load_scene(path: str | Path) -> Scene:
         fingertip.fail("start", f"must have y > 0 (in front of the base), got {start.tolist()}")
     fingertip.done()
 
+    demo_table = root.table("demo")
+    demo_force = demo_table.vector("force", None) if "force" in demo_table.data else None
+    caption = demo_table.text("caption", "")
+    demo_table.done()
     show = root.flag("show_regions", False)
     root.done()
-    return Scene(path, title, geometry, hardware, limits, strategy, objects, start, regions, show,
-                 anatomy)  # fmt: skip
+    return Scene(
+        path,
+        title,
+        geometry,
+        hardware,
+        limits,
+        strategy,
+        objects,
+        start,
+        regions,
+        show,
+        anatomy,
+        None if demo_force is None else np.asarray(demo_force),
+        caption,
+    )

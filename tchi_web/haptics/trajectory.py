@@ -17,10 +17,28 @@ from tchi_web.haptics.scene import HapticStep
 __all__ = ["SIMULATE_COLUMNS", "palpation_trajectory", "read_trajectory", "step_row"]
 
 SIMULATE_COLUMNS = (
-    "t", "x", "y", "z", "proxy_x", "proxy_y", "proxy_z",
-    "fd_x", "fd_y", "fd_z", "fr_x", "fr_y", "fr_z", "t1", "t2", "t3",
-    "feasible", "in_contact", "depth", "object", "layer",
-)  # fmt: skip
+    "t",
+    "x",
+    "y",
+    "z",
+    "proxy_x",
+    "proxy_y",
+    "proxy_z",
+    "fd_x",
+    "fd_y",
+    "fd_z",
+    "fr_x",
+    "fr_y",
+    "fr_z",
+    "t1",
+    "t2",
+    "t3",
+    "feasible",
+    "in_contact",
+    "depth",
+    "object",
+    "layer",
+)
 """Columns of a rendered step: time (s), fingertip and proxy (m), desired and rendered force
 (N), tensions (N), flags (0/1), penetration depth (m), touched object and layer."""
 
@@ -68,9 +86,18 @@ def read_trajectory(path: str | Path) -> list[tuple[int, float, tuple[float, flo
 def step_row(step: HapticStep) -> list:
     """One output row of `SIMULATE_COLUMNS` for a step."""
     return [
-        step.t, *step.position, *step.proxy, *step.desired, *step.rendered, *step.tensions,
-        int(step.feasible), int(step.in_contact), step.depth, step.object, step.layer,
-    ]  # fmt: skip
+        step.t,
+        *step.position,
+        *step.proxy,
+        *step.desired,
+        *step.rendered,
+        *step.tensions,
+        int(step.feasible),
+        int(step.in_contact),
+        step.depth,
+        step.object,
+        step.layer,
+    ]
 
 
 def palpation_trajectory(

@@ -1,0 +1,260 @@
+"""The browser app with a real viser server and a real headless Chromium (Debian's chromium).
+
+Screenshots are written to ``out/screenshots/`` (git-ignored) so a person can look at them.
+"""
+
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from tchi_web.app.server import TchiApp
+from tchi_web.haptics.scene import SCENES
+
+playwright = pytest.importorskip("playwright.sync_api")
+
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    # viser drains its messages in animation frames: keep background pages rendering too.
+    "--disable-renderer-backgrounding",
+    "--disable-background-timer-throttling",
+    "--disable-backgrounding-occluded-windows",
+]
+SHOTS = ROOT / "out" / "screenshots"
+TOKEN = "test-token"
+NODES = [
+    "/tchi/base",
+    "/tchi/cables",
+    "/tchi/fingertip",
+    "/tchi/tetrahedron",
+    "/tchi/force/desired",
+    "/tchi/force/rendered",
+    "/tchi/projection",
+    "/tchi/force_set",
+    "/tchi/target",
+    "/scene/back",
+    "/scene/spine",
+]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    path = shutil.which("chromium")
+    if path is None:
+        pytest.fail("Debian's chromium is not installed (apt-get install chromium)")
+    with playwright.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=path, args=CHROMIUM_FLAGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def app():
+    app = TchiApp(SCENES / "back.toml", port=free_port(), instructor_token=TOKEN)
+    app.start()
+    yield app
+    app.stop()
+
+
+def wait_for(predicate, timeout=20.0, what="condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def open_page(browser, url):
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(url)
+    page.wait_for_function(  # software WebGL on two cores: a busy page can take a while
+        "() => window.__viserMutable && window.__viserMutable.nodeRefFromName['/tchi/fingertip']",
+        timeout=90000,
+    )
+    return page
+
+
+def node_position(page, name):
+    """Where the page draws a node, m: its three.js object, else the pose it was created at."""
+    return np.array(
+        page.evaluate(
+            "n => { const r = window.__viserMutable.nodeRefFromName[n];"
+            " if (r && r.position) return [r.position.x, r.position.y, r.position.z];"
+            " const d = window.__viserMutable.nodePoseData[n]; return d ? d.position : null; }",
+            name,
+        )
+    )
+
+
+def input_for(page, label):
+    """The input in the GUI row of ``label``."""
+    row = page.locator("div.mantine-Flex-root", has=page.locator(f"label:text-is('{label}')"))
+    return row.locator("input").first
+
+
+def unlock(page):
+    input_for(page, "Instructor token").fill(TOKEN)
+    page.get_by_role("button", name="Unlock instructor controls").click()
+    page.get_by_text("Instructor: controls unlocked.").wait_for(timeout=10000)
+
+
+def test_page_connects_and_shows_every_node(browser, app):
+    page = open_page(browser, app.url)
+    names = page.evaluate("() => Object.keys(window.__viserSceneTree.getState())")
+    for name in NODES:
+        assert name in names, name
+    labels = [f"/tchi/base/B{i}" for i in (1, 2, 3)]
+    assert all(label in names for label in labels)
+    assert node_position(page, "/tchi/base/B1") == pytest.approx([-1.2, 0.0, 0.0])
+    page.close()
+
+
+def canvas_pixels(page, path):
+    page.wait_for_timeout(4000)  # the client fades the scene in
+    page.screenshot(path=str(path))
+    from PIL import Image
+
+    image = np.asarray(Image.open(path).convert("RGB"), dtype=int)
+    return image[:, :860]  # the 3D view, left of the GUI panel
+
+
+def test_screenshot_is_not_blank_and_shows_the_cables(browser, app):
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page = open_page(browser, app.url)
+    with_cables = canvas_pixels(page, SHOTS / "app_back.png")
+    background = np.array([255, 255, 255])
+    drawn = np.any(np.abs(with_cables - background) > 30, axis=2).mean()
+    assert drawn > 0.015, f"only {drawn:.1%} of the view is drawn"
+    app.view.cables.visible = False
+    try:
+        without = canvas_pixels(page, SHOTS / "app_back_no_cables.png")
+    finally:
+        app.view.cables.visible = True
+    changed = np.any(np.abs(with_cables - without) > 40, axis=2).sum()
+    assert changed > 300, f"hiding /tchi/cables changed only {changed} pixels"
+    page.close()
+
+
+def test_lx_typed_in_the_page_moves_b1(browser, app):
+    page = open_page(browser, app.url)
+    unlock(page)
+    lx = page.get_by_label("Lx (m)")
+    try:
+        lx.fill("1.0")
+        lx.press("Enter")
+        wait_for(lambda: app.scene.geometry.lx == pytest.approx(1.0), what="Lx = 1.0 on the server")
+        wait_for(
+            lambda: abs(node_position(page, "/tchi/base/B1")[0] + 1.0) < 1e-9,
+            what="B1 at x = -1.0 in the page",
+        )
+    finally:
+        app.set_geometry(1.2, 1.2)
+        app._sync_widgets()
+    page.close()
+
+
+def test_two_pages_see_the_same_fingertip(browser, app):
+    a, b = open_page(browser, app.url), open_page(browser, app.url)
+    mark = app.scene.anatomy.landmarks["T4"]
+    target = np.array(mark["skin"]) + 0.04 * np.array(mark["normal"])
+    app.set_fingertip(target)
+    wait_for(lambda: np.linalg.norm(app.loop.state.position - target) < 0.002, what="finger")
+
+    def both_follow():
+        here = np.asarray(app.loop.state.position)
+        pa, pb = node_position(a, "/tchi/fingertip"), node_position(b, "/tchi/fingertip")
+        return np.linalg.norm(pa - here) < 2e-3 and np.linalg.norm(pb - here) < 2e-3
+
+    wait_for(both_follow, timeout=60, what="both pages at the live fingertip")
+    pa, pb = node_position(a, "/tchi/fingertip"), node_position(b, "/tchi/fingertip")
+    assert np.linalg.norm(pa - pb) < 1e-3
+    a.close()
+    b.close()
+
+
+def test_a_viewer_without_the_token_cannot_change_parameters(browser, app):
+    page = open_page(browser, app.url)
+    lx = page.get_by_label("Lx (m)")
+    page.get_by_text("Viewer: controls are locked.").wait_for(timeout=30000)
+    wait_for(lx.is_disabled, what="the viewer's controls locked")
+    with pytest.raises(playwright.Error):
+        lx.fill("0.5", timeout=1500)
+    # Even a page that re-enables its input is refused by the server and put back.
+    page.evaluate(
+        "id => { const e = document.getElementById(id); e.disabled = false; }",
+        lx.get_attribute("id"),
+    )
+    lx.fill("0.5", force=True)
+    lx.press("Enter")
+    time.sleep(1.0)
+    assert app.scene.geometry.lx == 1.2
+    wait_for(lambda: lx.input_value() == "1.2", what="the viewer's Lx put back")
+    wrong = input_for(page, "Instructor token")
+    wrong.fill("not-the-token")
+    page.get_by_role("button", name="Unlock instructor controls").click()
+    page.get_by_text("Wrong token").wait_for(timeout=10000)
+    assert page.get_by_text("Viewer: controls are locked.").is_visible()
+    assert page.get_by_label("Lz (m)").is_disabled()  # untouched inputs stay locked
+    page.close()
+
+
+def test_serve_command_starts_prints_and_stops_cleanly():
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tchi_web",
+            "serve",
+            "--port",
+            str(port),
+            "--instructor-token",
+            "abc",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        lines = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not any("instructor token" in x for x in lines):
+            lines.append(proc.stdout.readline())
+        assert any(f"http://127.0.0.1:{port}" in x for x in lines), lines
+        assert any("instructor token: abc" in x for x in lines)
+        import urllib.request
+
+        assert urllib.request.urlopen(f"http://127.0.0.1:{port}/").status == 200
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0 and "cables at t_min" in out
+
+
+def test_serve_bad_arguments(cli):
+    run = cli("serve", "--port", "0")
+    assert run.rc == 2 and "--port" in run.err and len(run.err.strip().splitlines()) == 1
+    run = cli("serve", "--scene", "nope.toml")
+    assert run.rc == 2 and "no such scene file" in run.err

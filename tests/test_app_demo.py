@@ -1,0 +1,48 @@
+"""The instructor demos of the paper's examples in the browser (a server of their own)."""
+
+import pytest
+from test_app import SHOTS, TOKEN, browser, free_port, node_position, open_page, unlock, wait_for
+
+from tchi_web.app.server import TchiApp
+from tchi_web.haptics.scene import SCENES
+
+__all__ = ["browser"]  # the module-scoped browser fixture, shared
+
+
+@pytest.fixture(scope="module")
+def example_2():
+    app = TchiApp(SCENES / "paper_example_2.toml", port=free_port(), instructor_token=TOKEN)
+    app.start()
+    yield app
+    app.stop()
+
+
+def test_paper_example_2_shows_infeasible(browser, example_2):
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page = open_page(browser, example_2.url)
+    page.get_by_text("NOT feasible").first.wait_for(timeout=10000)
+    page.get_by_text("t2 = -0.187 N FAIL").wait_for(timeout=10000)
+    state = page.evaluate(
+        "() => window.__viserSceneTree.getState()['/tchi/projection/point'].message.props.color"
+    )
+    assert state == [220, 30, 30]  # red: P_int outside the base triangle
+    point = node_position(page, "/tchi/projection/point")
+    assert point == pytest.approx([-0.662, 0.0, -0.232], abs=1e-3)  # the paper's x0, z0
+    page.wait_for_timeout(1500)
+    page.screenshot(path=str(SHOTS / "paper_example_2.png"))
+    # The guided tour: Example 3 is feasible, its projection green.
+    unlock(page)
+    page.get_by_role("button", name="Example 3").click()
+    page.get_by_text("t2 = +0.111 N pass").wait_for(timeout=10000)
+    wait_for(
+        lambda: (
+            page.evaluate(
+                "() => window.__viserSceneTree.getState()"
+                "['/tchi/projection/point'].message.props.color"
+            )
+            == [20, 170, 60]
+        ),
+        what="a green projection point",
+    )
+    page.screenshot(path=str(SHOTS / "paper_example_3.png"))
+    page.close()
