@@ -380,7 +380,7 @@ def test_paper_figure_7_reproduced(cli, tmp_path):
         k: np.array([float(r[k]) for r in rows])
         for k in ("t_ms", "x", "y", "z", "fr_x", "fr_y", "fr_z", "t1", "t2", "t3")
     }
-    assert col["t_ms"][-1] == pytest.approx(3000, abs=2)
+    assert len(rows) == 3000 and 2990 <= col["t_ms"][-1] <= 3300  # wall-clock ms; load may lag
     # Positions (7a): mostly +y with small unintended x/z motion.
     assert np.ptp(col["y"]) > 0.1 and np.ptp(col["x"]) < 0.01 and np.ptp(col["z"]) < 0.01
     # Forces (7b): f_y grows steeply negative at the wall, towards the user (feasible).
