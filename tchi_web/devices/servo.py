@@ -209,6 +209,7 @@ class ServoLoop:
         self._gain = 0.0
         self._armed = False
         self._last_x: tuple[float, float, float] | None = None
+        self._spin_s = 0.0006
         self._starts = np.zeros(1 << 16)  # ring of tick start times, s (perf_counter)
         self._n_starts = 0
 
@@ -249,9 +250,8 @@ class ServoLoop:
         switch = sys.getswitchinterval()
         sys.setswitchinterval(min(switch, 0.0005))
         self.stats.priority = realtime_priority()
+        self._spin_s = 0.00015 if self.stats.priority != "normal" else 0.0006
         gc.freeze()  # what exists now is never scanned again
-        thresholds = gc.get_threshold()
-        gc.set_threshold(100_000, thresholds[1], thresholds[2])  # collected in the slack
         device, stats = self.device, self.stats
         stage_sum = dict.fromkeys(STAGES, 0.0)
         starts: list[float] = []
@@ -282,7 +282,6 @@ class ServoLoop:
             device.command(self._safe)
             device.close()
             sys.setswitchinterval(switch)
-            gc.set_threshold(*thresholds)
             if self.recorder is not None:
                 self.recorder.flush()
         self._summarise(starts, stage_sum)
@@ -296,16 +295,19 @@ class ServoLoop:
         return np.diff(self._starts[idx])
 
     def _wait(self, deadline: float) -> None:
-        """Sleep to 0.6 ms before the deadline, then spin: OS sleeps overshoot by 0.1-1 ms.
+        """Sleep to just before the deadline, then spin the rest.
 
-        Young-generation garbage collection is done here, in the slack, not inside a tick.
+        Under SCHED_FIFO the OS wakes the thread within ~0.1 ms, so 0.15 ms of spinning is
+        enough; without it sleeps overshoot by up to a millisecond, so it spins 0.6 ms. Young-
+        generation garbage collection is done here, in the slack, not inside a tick.
         """
         delay = deadline - time.perf_counter()
-        if delay > 0.0008 and gc.get_count()[0] > 500:
-            gc.collect(0)
+        if delay > 0.0008 and gc.get_count()[0] > 350:
+            gc.collect(0)  # before the threshold (700) would make a tick do it
             delay = deadline - time.perf_counter()
-        if delay > 0.0007:
-            time.sleep(delay - 0.0006)
+        margin = self._spin_s
+        if delay > margin + 0.0001:
+            time.sleep(delay - margin)
         while time.perf_counter() < deadline:
             pass
 
