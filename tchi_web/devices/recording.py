@@ -23,6 +23,7 @@ import numpy as np
 from tchi_web.core import Geometry, HardwareSpec, TensionLimits, inverse_kinematics
 from tchi_web.devices.device import DeviceSample, DeviceStatus, HapticDevice, tchi_specs
 from tchi_web.devices.protocol import Fault, Status
+from tchi_web.haptics.trajectory import SIMULATE_COLUMNS
 
 __all__ = ["COLUMNS", "Recorder", "Recording", "ReplayDevice", "read_recording"]
 
@@ -61,35 +62,7 @@ COLUMNS = (
 ROW = struct.Struct("<20d5BHI")
 LAYERS = ("", "skin", "tissue", "bone", "surface")
 MODES = ("force", "position", "combined")
-CSV_COLUMNS = (
-    "t",
-    "x",
-    "y",
-    "z",
-    "proxy_x",
-    "proxy_y",
-    "proxy_z",
-    "fd_x",
-    "fd_y",
-    "fd_z",
-    "fr_x",
-    "fr_y",
-    "fr_z",
-    "t1",
-    "t2",
-    "t3",
-    "feasible",
-    "in_contact",
-    "depth",
-    "object",
-    "layer",
-    "L1",
-    "L2",
-    "L3",
-    "mode",
-    "faults",
-    "t_ms",
-)
+CSV_COLUMNS = (*SIMULATE_COLUMNS, "L1", "L2", "L3", "mode", "faults", "t_ms")
 """The CSV export: the columns of ``tchi-web simulate``, then lengths, mode, faults and time in
 ms (the paper's Figure 7 axis)."""
 
