@@ -193,6 +193,35 @@ def test_two_pages_see_the_same_fingertip(browser, app):
     b.close()
 
 
+def drag_target(page, position):
+    """What the page sends when /tchi/target's gizmo is dragged to ``position`` (m)."""
+    page.evaluate(
+        "p => window.__viserMutable.sendMessage({type: 'TransformControlsUpdateMessage',"
+        " name: '/tchi/target', wxyz: [1, 0, 0, 0], position: p, owner: ''})",
+        list(position),
+    )
+
+
+def test_dragging_the_hand_moves_the_finger_for_instructors_only(browser, app):
+    mark = app.scene.anatomy.landmarks["T9"]
+    goal = np.array(mark["skin"]) + 0.05 * np.array(mark["normal"])
+    viewer = open_page(browser, app.url)
+    before = tuple(app.loop.target)
+    drag_target(viewer, goal)
+    viewer.get_by_text("Unlock the instructor role to move the fingertip.").wait_for(timeout=10000)
+    assert tuple(app.loop.target) == before
+    instructor = open_page(browser, app.url)
+    unlock(instructor)
+    drag_target(instructor, goal)
+    wait_for(lambda: np.allclose(app.loop.target, goal), what="the hand at the dragged point")
+    wait_for(
+        lambda: np.linalg.norm(np.array(app.loop.state.position) - goal) < 0.003,
+        what="the simulated finger following the hand",
+    )
+    viewer.close()
+    instructor.close()
+
+
 def test_a_viewer_without_the_token_cannot_change_parameters(browser, app):
     page = open_page(browser, app.url)
     lx = page.get_by_label("Lx (m)")

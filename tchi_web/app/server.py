@@ -354,8 +354,20 @@ class TchiApp:
         if self.view.target is not None:
             self.view.target.position = event.target.value
 
-    def _target_moved(self, handle) -> None:
-        self.set_fingertip(handle.position)
+    def _target_moved(self, event) -> None:
+        """The simulated user's hand dragged in a page: instructors only."""
+        if event.client is None:
+            return
+        if not self._is_instructor(event.client):
+            event.client.add_notification(
+                "Viewer",
+                "Unlock the instructor role to move the fingertip.",
+                color="yellow",
+                auto_close_seconds=3.0,
+            )
+            event.target.position = tuple(self.loop.target)  # put the gizmo back
+            return
+        self.set_fingertip(event.target.position)
 
     def _force_changed(self, event, key: str) -> None:
         if self._refuse(event):

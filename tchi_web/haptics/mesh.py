@@ -364,23 +364,6 @@ class MeshIndex:
         """The three vertex ids of ``face``."""
         return self._face_list[face]
 
-    def ray_depths(
-        self, origins: np.ndarray, directions: np.ndarray, max_depth: float
-    ) -> np.ndarray:
-        """Distance (m) along each ray to the first face it crosses from outside, capped.
-
-        Args:
-            origins, directions: (N, 3); directions are unit vectors.
-            max_depth: rays that cross nothing within this distance return it.
-        """
-        out = np.full(len(origins), float(max_depth))
-        ends = origins + directions * max_depth
-        for i, (a, b) in enumerate(zip(origins.tolist(), ends.tolist(), strict=True)):
-            hit = self.first_hit(tuple(a), tuple(b))
-            if hit is not None:
-                out[i] = hit[0] * max_depth
-        return out
-
 
 def _closest_on_triangle(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Closest point to p on triangle abc (Voronoi regions of vertices, edges, face)."""
