@@ -5,7 +5,7 @@ simulated student palpate, and measures the servo loop's rate, period jitter and
 2 ms over ``--seconds`` with no client, then again with 10 websocket clients connected (viser's
 own protocol, reading every message as a browser does; real browsers would add a software WebGL
 renderer each on this machine), in a process of their own. It prints both, their ratio, and
-the scene updates per second each client received (updates that move /tchi/fingertip).
+the scene updates per second each client received (decoded frames that update /tchi nodes).
 
 Run: python bench/app.py [--seconds 20] [--clients 10]
 """
@@ -18,13 +18,15 @@ import multiprocessing
 import socket
 import time
 
+import msgspec
 import numpy as np
 import websockets
+import zstandard
 
 from tchi_web.app.server import TchiApp
-from tchi_web.devices.device import scripted_target
 from tchi_web.haptics.scene import SCENES
-from tchi_web.haptics.trajectory import palpation_trajectory
+
+_ZSTD = zstandard.ZstdDecompressor()
 
 
 def loop_figures(app: TchiApp, seconds: float) -> dict[str, float]:
@@ -39,18 +41,38 @@ def loop_figures(app: TchiApp, seconds: float) -> dict[str, float]:
     }
 
 
+def scene_updates(frame: bytes) -> int | None:
+    """1 if a viser frame (zstd-compressed msgpack) updates a /tchi node, 0 if not, None if it
+    is not a frame of messages. viser sends only what changed, so a still fingertip is absent
+    from a frame that moves the cables' colours."""
+    if len(frame) < 16:
+        return None
+    size = int.from_bytes(frame[8:16], "little")
+    try:
+        body = msgspec.msgpack.decode(_ZSTD.decompress(frame[16 : 16 + size]))
+    except (zstandard.ZstdError, msgspec.DecodeError):
+        return None
+    messages = body.get("messages", []) if isinstance(body, dict) else []
+    return sum(
+        1
+        for m in messages
+        if isinstance(m, dict) and m.get("name") == "/tchi/fingertip" and "position" in m
+    )
+
+
 async def client(url: str, seconds: float, counts: list[int], index: int) -> None:
     async with websockets.connect(url, max_size=None, subprotocols=["viser-v1.1.1"]) as ws:
         start = None
         while True:
             message = await ws.recv()
-            if start is None and b"/tchi/fingertip" in message:
-                start = time.monotonic()  # the initial scene has arrived
-            if start is not None:
-                if time.monotonic() - start > seconds:
-                    return
-                if isinstance(message, bytes):  # one frame may batch several updates
-                    counts[index] += message.count(b"/tchi/fingertip")
+            updates = scene_updates(message) if isinstance(message, bytes) else None
+            if start is None:
+                if updates:
+                    start = time.monotonic()  # the first live update after the initial scene
+                continue
+            if time.monotonic() - start > seconds:
+                return
+            counts[index] += updates or 0
 
 
 def crowd(url: str, seconds: float, n: int, pipe) -> None:
@@ -71,9 +93,9 @@ def main() -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    app = TchiApp(SCENES / "back.toml", port=port, instructor_token="bench")
-    t, points = palpation_trajectory(app.scene.anatomy)
-    app.device.physics.target = scripted_target("trajectory", points[0], trajectory=(t, points))
+    app = TchiApp(
+        SCENES / "back.toml", device="sim?script=palpate", port=port, instructor_token="bench"
+    )
     app.start()
     time.sleep(2.0)
     try:

@@ -1,8 +1,9 @@
 """The tchi-web browser app: a viser server over the servo loop.
 
-`TchiApp` runs the servo loop (its own thread, 1 kHz) and a viser server; a publisher thread
-draws the loop's latest state into the shared 3D scene at ``update_hz`` (30 Hz), so every
-browser sees the same live device, and never touches the loop's timing.
+`TchiApp` runs the servo loop (1 kHz, in a process of its own: `LoopProcess`) and a viser
+server; a publisher thread draws the loop's latest state into the shared 3D scene at
+``update_hz`` (40 Hz, so that browsers get over 30 distinct updates a second). Every browser
+sees the same live device, and nothing here touches the loop's timing or shares its GIL.
 
 Every browser gets its own GUI. Changing anything needs the instructor role, unlocked by typing
 the token printed at start (or given with ``--instructor-token``); other browsers are viewers,
@@ -36,8 +37,8 @@ from tchi_web.core import (
     grid_points,
     map_force,
 )
-from tchi_web.devices.device import SimulatedDevice
-from tchi_web.devices.servo import ServoLoop, open_device
+from tchi_web.devices.device import parse_device_uri
+from tchi_web.devices.process import LoopProcess
 from tchi_web.haptics.scene import Scene, load_scene
 
 __all__ = ["PAPER_POSE_LENGTHS", "TchiApp"]
@@ -67,15 +68,20 @@ class TchiApp:
         host: str = "127.0.0.1",
         port: int = 8080,
         instructor_token: str | None = None,
-        update_hz: float = 30.0,
+        update_hz: float = 40.0,
         mode: str = "force",
     ):
         self.scene: Scene = load_scene(scene_path)
         self.token = instructor_token or secrets.token_urlsafe(9)
         self.update_hz = update_hz
-        self.device = open_device(device, self.scene)
-        self.simulated = isinstance(self.device, SimulatedDevice)
-        self.loop = ServoLoop(self.device, self.scene, mode=mode)
+        self.simulated = parse_device_uri(device)[0] == "sim"
+        self.loop = LoopProcess(
+            scene_path,
+            device,
+            mode=mode,
+            start=self.scene.start,
+            objects=[o.name for o in self.scene.objects],
+        )
         self.lock = threading.RLock()
         demo = self.scene.demo_force
         self.force_source = "typed" if demo is not None else "contact"
@@ -124,9 +130,7 @@ class TchiApp:
         g = Geometry(lx=lx, lz=lz)
         with self.lock:
             self.scene.geometry = g
-            self.device.geometry = g
-            if self.simulated:
-                self.device.physics.geometry = g
+            self.loop.command("geometry", lx, lz)
             self.view.set_geometry(g)
 
     def set_limits(self, t_min: float, t_max: float, pulley_radius_m: float) -> None:
@@ -135,7 +139,7 @@ class TchiApp:
         limits = TensionLimits(t_min=t_min, t_max=min(t_max, hw.t_max))
         with self.lock:
             self.scene.hardware, self.scene.limits = hw, limits
-            self.loop._safe = (limits.t_min,) * 3
+            self.loop.command("limits", limits.t_min, limits.t_max, hw)
 
     def set_fingertip(self, position) -> None:
         """Where the simulated user's hand takes the finger, m."""
@@ -146,9 +150,7 @@ class TchiApp:
         self.set_geometry(0.8, 0.9)
         self.set_limits(0.0, self.scene.limits.t_max, self.scene.hardware.pulley_radius_m)
         pose = forward_kinematics(self.scene.geometry, PAPER_POSE_LENGTHS)
-        if self.simulated:
-            self.device.physics.x = pose.copy()
-            self.device.physics.v[:] = 0.0
+        self.loop.command("pose", tuple(pose.tolist()))
         self.set_fingertip(pose)
         self.force_source = "typed"
         self.typed_force = np.array(PAPER_FORCES[k - 1])
@@ -379,6 +381,7 @@ class TchiApp:
             self.typed_force = np.array(value, dtype=float)
         elif key == "strategy":
             self.scene.strategy = value
+            self.loop.command("strategy", value)
         else:
             self.show_force_set = bool(value)
             self.view.force_set_edges.visible = self.view.force_set_ball.visible = bool(value)

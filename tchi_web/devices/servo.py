@@ -20,7 +20,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -209,6 +209,7 @@ class ServoLoop:
         self._gain = 0.0
         self._armed = False
         self._last_x: tuple[float, float, float] | None = None
+        self.after_tick: Callable[[ServoLoop], None] | None = None  # e.g. publish the state
         self._spin_s = 0.0006
         self._starts = np.zeros(1 << 16)  # ring of tick start times, s (perf_counter)
         self._n_starts = 0
@@ -271,6 +272,8 @@ class ServoLoop:
                 self._n_starts += 1
                 self._tick(start - t0, stage_sum)
                 stats.ticks += 1
+                if self.after_tick is not None:
+                    self.after_tick(self)
                 deadline += self.period
                 if clock() > deadline:
                     stats.missed += 1
