@@ -113,8 +113,13 @@ class TchiApp:
         return f"http://{self.server.get_host()}:{self.server.get_port()}"
 
     def start(self) -> None:
-        """Start the servo loop and the scene publisher."""
-        self.loop.start()
+        """Start the servo loop and the scene publisher; a device that cannot be opened
+        stops the server too and raises `DeviceError`."""
+        try:
+            self.loop.start()
+        except Exception:
+            self.server.stop()
+            raise
         self._publisher.start()
 
     def stop(self) -> None:

@@ -40,6 +40,7 @@ def _child(scene_path, uri, mode, rate_hz, state, seq, starts, count, commands, 
     try:
         scene = load_scene(scene_path)
         device = open_device(uri, scene, rate_hz=rate_hz)
+        device.open()  # fail here, before "ready", if the device does not answer
         loop = ServoLoop(device, scene, mode=mode, rate_hz=rate_hz)
     except Exception as exc:  # reported to the parent, which raises it
         replies.put(("error", f"{type(exc).__name__}: {exc}"))
@@ -228,7 +229,7 @@ class LoopProcess:
     @property
     def stats(self) -> LoopStats:
         r = self._read()
-        dead = self._seq.value > 0 and not self._process.is_alive() and r[_RUNNING] > 0
+        dead = self._process.pid is not None and not self._process.is_alive()
         lost = bool(r[_LOST]) or dead
         if lost and not self._message:
             try:
