@@ -478,21 +478,20 @@ def load_scene(path: str | Path) -> Scene:
         obj_damping = table.number("damping", damping, low=0.0, high=1e3)
         if kind in ("back", "mesh"):
             obj_friction = _friction(table, friction)
+            material = {
+                "stiffness": obj_stiffness,
+                "damping": obj_damping,
+                "friction": obj_friction,
+                "shading": shading,
+                "max_force": max_force,
+            }
             if kind == "back":
                 if anatomy is not None:
                     table.fail("type", "a scene has at most one back")
                 anatomy = load_back(ASSETS)
                 index = MeshIndex(anatomy.skin.vertices, anatomy.skin.faces)
                 renderer = ProxyMesh(
-                    name,
-                    index,
-                    stiffness=obj_stiffness,
-                    damping=obj_damping,
-                    friction=obj_friction,
-                    shading=shading,
-                    max_force=max_force,
-                    tissue=tissue,
-                    bone_depth=anatomy.tissue_depth,
+                    name, index, **material, tissue=tissue, bone_depth=anatomy.tissue_depth
                 )
                 objects.append(
                     SceneObject(name, kind, renderer, anatomy.skin, {"spine": anatomy.spine})
@@ -508,15 +507,7 @@ def load_scene(path: str | Path) -> Scene:
                     table.fail("path", str(exc))
                 mesh.apply_translation(offset)
                 index = MeshIndex(mesh.vertices, mesh.faces)
-                renderer = ProxyMesh(
-                    name,
-                    index,
-                    stiffness=obj_stiffness,
-                    damping=obj_damping,
-                    friction=obj_friction,
-                    shading=shading,
-                    max_force=max_force,
-                )
+                renderer = ProxyMesh(name, index, **material)
                 objects.append(SceneObject(name, kind, renderer, mesh))
         else:
             ramp = _ramp(table)
