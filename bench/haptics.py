@@ -5,7 +5,9 @@ palpation session (12 candidate sites pressed and rubbed, then a sweep down the 
 prints the median and p99 per step. As the baseline it times `trimesh.proximity.closest_point`
 (the naive query) on points of the same trajectory, printed as a ratio. Then it replays the
 session without friction and compares the proxy's distance to the fingertip with the exact
-closest-point distance (the proxy's distance error).
+closest-point distance (the proxy's distance error). Last, the tissue along the midline:
+the force 4 mm under the skin over each spinous process against the gap below it, and the
+largest step change of the force sweeping down the midline 4 mm deep in 0.25 mm steps.
 
 Run: python bench/haptics.py [--baseline-points N]
 """
@@ -13,6 +15,7 @@ Run: python bench/haptics.py [--baseline-points N]
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 
 import numpy as np
@@ -96,6 +99,52 @@ def main() -> None:
         f"proxy distance error vs exact closest points ({len(sample)} contact steps, no "
         f"friction): median {np.median(error):.4f} mm, p99 {np.percentile(error, 99):.4f} mm, "
         f"max {error.max():.4f} mm (target < 0.1 mm)"
+    )
+    midline(load_scene(SCENES / "back.toml"))
+
+
+def midline(scene) -> None:
+    """Force 4 mm deep over each process vs the gap below it; continuity along the midline."""
+    from tchi_web.haptics.anatomy import LEVELS
+
+    renderer = scene.objects[0].renderer
+    renderer.friction, renderer.damping = Friction(), 0.0
+    index, marks = renderer.index, scene.anatomy.landmarks
+
+    def on_skin(point, normal):
+        a, b = point + 0.03 * normal, point - 0.03 * normal
+        s, _ = index.first_hit(tuple(a), tuple(b))
+        return a + s * (b - a)
+
+    def pressed(skin, normal):
+        pipeline = HapticPipeline(scene)
+        pipeline.reset(skin + 0.02 * normal)
+        path = [skin + d * normal for d in np.arange(0.02, -0.004 - 1e-9, -1e-4)]
+        for i, p in enumerate(path):
+            step = pipeline.step(i * 1e-3, p)
+        return float(np.linalg.norm(step.desired))
+
+    rises = []
+    for upper, lower in itertools.pairwise(LEVELS):
+        a, b = marks[upper], marks[lower]
+        normal = np.asarray(a["normal"])
+        gap = on_skin((np.asarray(a["skin"]) + np.asarray(b["skin"])) / 2, normal)
+        rises.append(pressed(np.asarray(a["skin"]), normal) - pressed(gap, normal))
+    path = []
+    for a, b in itertools.pairwise(LEVELS):
+        pa, pb = np.asarray(marks[a]["skin"]), np.asarray(marks[b]["skin"])
+        normal = np.asarray(marks[a]["normal"])
+        for s in np.linspace(0, 1, max(2, int(np.linalg.norm(pb - pa) / 0.00025)), endpoint=False):
+            path.append(on_skin(pa + s * (pb - pa), normal) - 0.004 * normal)
+    pipeline = HapticPipeline(scene)
+    pipeline.reset(path[0] + 0.03 * np.asarray(marks[LEVELS[0]]["normal"]))
+    forces = np.array([pipeline.step(i * 1e-3, p).desired for i, p in enumerate(path)])
+    jump = np.linalg.norm(np.diff(forces[5:], axis=0), axis=1).max()
+    print(
+        f"midline, 4 mm under the skin: over each spinous process the force is "
+        f"{min(rises):.2f}-{max(rises):.2f} N higher than in the gap below it (target >= "
+        f"0.3 N); sweeping C7 to L5 in 0.25 mm steps the force changes by at most "
+        f"{jump:.3f} N per step"
     )
 
 
