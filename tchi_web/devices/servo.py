@@ -347,9 +347,8 @@ class ServoLoop:
             return
         c = clock()
         stage_sum["kinematics"] += c - b
-        if self.mode == "position":
+        if self.mode == "position":  # the mode is fixed: contacts are never rendered
             desired, deepest, name = (0.0, 0.0, 0.0), None, ""
-            self.pipeline.contact(t, x)  # keep the proxies following the finger
         else:
             desired, deepest, name = self.pipeline.contact(t, x)
         contact_force = math.sqrt(sum(f * f for f in desired))
