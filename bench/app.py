@@ -1,11 +1,19 @@
 """Benchmark of the browser app: the servo loop with 0 and with 10 connected clients.
 
-Starts the app on the default scene (the haptic back, simulated fingertip) on 127.0.0.1, lets the
-simulated student palpate, and measures the servo loop's rate, period jitter and periods over
-2 ms over ``--seconds`` with no client, then again with 10 websocket clients connected (viser's
-own protocol, reading every message as a browser does; real browsers would add a software WebGL
-renderer each on this machine), in a process of their own. It prints both, their ratio, and
-the scene updates per second each client received (decoded frames that update /tchi nodes).
+Starts the app on the default scene (the haptic back) on 127.0.0.1 with the simulated student
+palpating (the scripted session, repeated), and measures the servo loop's rate, period jitter
+and periods over 2 ms over ``--seconds`` in three phases:
+
+1. no client (the baseline);
+2. ``--clients`` websocket clients in a process of their own, speaking viser's protocol and
+   decoding every frame as a browser does; each counts the scene updates it receives (new
+   fingertip positions: viser sends only what changed);
+3. one real headless Chromium page (Debian's chromium, 1280 x 800), which counts the same
+   updates in the frames its web worker receives, and the frames it draws (on this machine
+   WebGL is software-rendered, so drawing, not delivery, limits what it shows). Skipped with a
+   message when chromium or playwright is missing.
+
+It prints the loop figures of each phase, their ratio to the baseline, and the update rates.
 
 Run: python bench/app.py [--seconds 20] [--clients 10]
 """
@@ -15,6 +23,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import multiprocessing
+import shutil
 import socket
 import time
 
@@ -29,9 +38,10 @@ from tchi_web.haptics.scene import SCENES
 _ZSTD = zstandard.ZstdDecompressor()
 
 
-def loop_figures(app: TchiApp, seconds: float) -> dict[str, float]:
+def loop_figures(app: TchiApp, seconds: float, window: float | None = None) -> dict[str, float]:
+    """Sleep ``seconds``, then the loop's figures over the last ``window`` s (default: those)."""
     time.sleep(seconds)
-    periods = app.loop.recent_periods(seconds)
+    periods = app.loop.recent_periods(window or seconds)
     jitter = np.abs(periods - app.loop.period) * 1e3
     return {
         "rate_hz": (len(periods)) / periods.sum(),
@@ -42,9 +52,8 @@ def loop_figures(app: TchiApp, seconds: float) -> dict[str, float]:
 
 
 def scene_updates(frame: bytes) -> int | None:
-    """1 if a viser frame (zstd-compressed msgpack) updates a /tchi node, 0 if not, None if it
-    is not a frame of messages. viser sends only what changed, so a still fingertip is absent
-    from a frame that moves the cables' colours."""
+    """How many new fingertip positions a viser frame (zstd-compressed msgpack) carries, or None
+    if it is not a frame of messages."""
     if len(frame) < 16:
         return None
     size = int.from_bytes(frame[8:16], "little")
@@ -85,6 +94,64 @@ def crowd(url: str, seconds: float, n: int, pipe) -> None:
     pipe.send(counts)
 
 
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+DRAWN = """seconds => new Promise(resolve => {
+  const t0 = performance.now();
+  let frames = 0;
+  function frame() {
+    frames += 1;
+    if (performance.now() - t0 < 1000 * seconds) requestAnimationFrame(frame);
+    else resolve([frames, (performance.now() - t0) / 1000]);
+  }
+  requestAnimationFrame(frame);
+})"""
+
+
+def browser_phase(app: TchiApp, seconds: float) -> dict[str, float] | str:
+    """Loop figures while one Chromium page shows the app, and what the page got and drew."""
+    path = shutil.which("chromium")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        return "skipped: playwright is not installed"
+    if path is None:
+        return "skipped: Debian's chromium is not installed"
+    received: list[int] = []
+
+    def watch(ws) -> None:
+        ws.on("framereceived", lambda data: received.append(scene_updates(data) or 0))
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=path, args=CHROMIUM_FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.on("websocket", watch)  # viser's web worker's socket too
+            page.goto(app.url)
+            page.wait_for_function(
+                "() => window.__viserMutable && "
+                "window.__viserMutable.nodeRefFromName['/tchi/fingertip']",
+                timeout=120_000,
+            )
+            page.wait_for_timeout(3000)  # the initial scene, and frames already queued
+            before = sum(received)
+            drawn, elapsed = page.evaluate(DRAWN, seconds)
+            updates = sum(received) - before
+        finally:
+            browser.close()
+    figures = loop_figures(app, 0.0, window=elapsed)
+    figures.update(received_per_s=updates / elapsed, drawn_per_s=drawn / elapsed)
+    return figures
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="length of each phase, s")
@@ -110,28 +177,39 @@ def main() -> None:
         crowded = loop_figures(app, args.seconds - 3.0)
         counts = parent.recv()
         runner.join(30)
+        browser = browser_phase(app, args.seconds)
     finally:
         app.stop()
     print(
         f"app on {app.scene.title}, simulated fingertip palpating; loop targets: rate within "
         "1% of 1 kHz, under 0.1% of periods over 2 ms"
     )
-    for name, f in (("0 clients", alone), (f"{args.clients} clients", crowded)):
+    phases = [("0 clients", alone), (f"{args.clients} clients", crowded)]
+    if isinstance(browser, dict):
+        phases.append(("Chromium", browser))
+    for name, f in phases:
         print(
             f"  {name:>10}: rate {f['rate_hz']:.2f} Hz, jitter p50 {f['jitter_p50_ms']:.4f} ms, "
             f"p99 {f['jitter_p99_ms']:.4f} ms, periods over 2 ms "
             f"{100 * f['over_2ms_share']:.3f}%"
         )
-    print(
-        f"  ratio {args.clients} clients / 0 clients: rate "
-        f"{crowded['rate_hz'] / alone['rate_hz']:.4f}, jitter p99 "
-        f"{crowded['jitter_p99_ms'] / max(alone['jitter_p99_ms'], 1e-9):.2f}"
-    )
+    for name, f in phases[1:]:
+        print(
+            f"  ratio {name} / 0 clients: rate {f['rate_hz'] / alone['rate_hz']:.4f}, jitter "
+            f"p99 {f['jitter_p99_ms'] / max(alone['jitter_p99_ms'], 1e-9):.2f}"
+        )
     rates = np.array(counts) / args.seconds
     print(
-        f"  scene updates received per client: min {rates.min():.1f}/s, median "
+        f"  scene updates received per websocket client: min {rates.min():.1f}/s, median "
         f"{np.median(rates):.1f}/s (target >= 30/s; the app publishes at {app.update_hz:g} Hz)"
     )
+    if isinstance(browser, dict):
+        print(
+            f"  Chromium page: received {browser['received_per_s']:.1f} scene updates/s, drew "
+            f"{browser['drawn_per_s']:.1f} frames/s (software WebGL)"
+        )
+    else:
+        print(f"  Chromium page: {browser}")
 
 
 if __name__ == "__main__":

@@ -2,9 +2,15 @@
 
 Starts ``tchi-web emulate`` as a separate process on 127.0.0.1, runs the servo loop against it
 for ``--seconds`` (60 by default) with the wall scene (the emulated user pushing into the wall),
-then again with the haptic back scene (the emulated student palpating the 12 candidate sites),
+then again with the haptic back scene (the emulated student palpating the 12 candidate sites
+and the midline, over and over),
 and prints for each: achieved rate, period jitter p50/p99, the share of periods over 2 ms,
 missed deadlines, link counters and the mean time per stage.
+
+First it measures the machine's floor: the loop's own wait (same priority, same sleep-then-spin)
+with no work at all, in the same process. Periods over 2 ms there come from the machine (a
+virtual CPU descheduled by its host, interrupts), not from tchi-web; each run's share is also
+printed as a ratio to the floor's.
 
 Run: python bench/loop.py [--seconds 60]
 """
@@ -12,17 +18,54 @@ Run: python bench/loop.py [--seconds 60]
 from __future__ import annotations
 
 import argparse
+import gc
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
-from tchi_web.devices.servo import ServoLoop, open_device
+from tchi_web.devices.servo import ServoLoop, _PeriodTally, open_device, realtime_priority
 from tchi_web.haptics.scene import SCENES, load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run(scene_name: str, script: str, seconds: float) -> None:
+def machine_floor(seconds: float) -> float:
+    """Run the servo loop's wait alone at 1 kHz for ``seconds``; print and return the share of
+    periods over 2 ms."""
+    scene = load_scene(SCENES / "wall.toml")
+    loop = ServoLoop(open_device("sim", scene), scene)  # only its wait is used
+    tally = _PeriodTally(loop.period)
+    longest = [0.0]
+
+    def spin() -> None:
+        fifo = realtime_priority() != "normal"
+        loop._spin_s = 0.00015 if fifo else 0.0006
+        gc.freeze()
+        deadline = last = time.perf_counter()
+        for _ in range(round(seconds / loop.period)):
+            loop._wait(deadline)
+            now = time.perf_counter()
+            tally.add(now)
+            longest[0] = max(longest[0], now - last)
+            last = now
+            deadline += loop.period
+
+    thread = threading.Thread(target=spin, name="floor")
+    thread.start()
+    thread.join()
+    share = tally.over_2ms / tally.periods
+    print(
+        f"machine floor ({seconds:g} s of the loop's wait with no work): rate "
+        f"{tally.periods / (tally.last - tally.first):.2f} Hz, periods over 2 ms "
+        f"{tally.over_2ms} of {tally.periods} ({100 * share:.3f}%), longest "
+        f"{1e3 * longest[0]:.1f} ms"
+    )
+    return share
+
+
+def run(scene_name: str, script: str, seconds: float, floor: float) -> None:
     emulator = subprocess.Popen(
         [
             sys.executable,
@@ -58,7 +101,8 @@ def run(scene_name: str, script: str, seconds: float) -> None:
     )
     print(
         f"  periods over 2 ms: {stats.over_2ms} of {periods} "
-        f"({100 * stats.over_2ms / periods:.3f}%; target < 0.1%), missed deadlines "
+        f"({100 * stats.over_2ms / periods:.3f}%; target < 0.1%; "
+        f"{stats.over_2ms / periods / max(floor, 1e-9):.2f}x the machine floor), missed deadlines "
         f"{stats.missed}, stale samples {stats.stale}, link lost {stats.link_lost}"
     )
     print(f"  link: {stats.link}")
@@ -69,8 +113,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="length of each run, s")
     args = parser.parse_args()
-    run("wall.toml", "push", args.seconds)
-    run("back.toml", "palpate", args.seconds)
+    floor = machine_floor(args.seconds)
+    run("wall.toml", "push", args.seconds, floor)
+    run("back.toml", "palpate", args.seconds, floor)
 
 
 if __name__ == "__main__":

@@ -437,25 +437,20 @@ def _emulate(args: argparse.Namespace) -> int:
     import signal
     from urllib.parse import urlparse
 
-    from tchi_web.devices.device import FingerPhysics, scripted_target
+    from tchi_web.devices.device import FingerPhysics
     from tchi_web.devices.link import DeviceEmulator, SerialTransport, UdpTransport, open_pty
+    from tchi_web.devices.servo import scene_target
     from tchi_web.haptics.scene import load_scene
 
     scene = load_scene(_scene_path(args.scene))
-    trajectory = None
-    script = args.script
-    if script == "palpate":
-        if scene.anatomy is None:
-            raise UsageError("tchi-web emulate: --script palpate needs a scene with the back")
-        from tchi_web.haptics.trajectory import palpation_trajectory
-
-        trajectory, script = palpation_trajectory(scene.anatomy), "trajectory"
+    if args.script == "palpate" and scene.anatomy is None:
+        raise UsageError("tchi-web emulate: --script palpate needs a scene with the back")
     physics = FingerPhysics(
         scene.geometry,
         scene.hardware,
         scene.limits,
         scene.start,
-        scripted_target(script, scene.start, trajectory=trajectory),
+        scene_target(args.script, scene),
     )
     uri = urlparse(args.listen)
     if uri.scheme == "udp" and uri.hostname and uri.port is not None:

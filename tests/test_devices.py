@@ -27,8 +27,9 @@ from tchi_web.devices.protocol import (
     encode,
 )
 from tchi_web.devices.recording import ROW, read_recording
-from tchi_web.devices.servo import ServoLoop
-from tchi_web.haptics.scene import SCENES, load_scene
+from tchi_web.devices.servo import ServoLoop, _PeriodTally, scene_target
+from tchi_web.haptics.scene import SCENES, HapticPipeline, load_scene
+from tchi_web.haptics.trajectory import palpation_trajectory
 
 WALL = str(SCENES / "wall.toml")
 
@@ -448,6 +449,41 @@ def test_position_control_guides_the_finger_to_a_landmark():
     assert loop.state.feasible and np.all(np.array(loop.state.tensions) >= scene.limits.t_min)
 
 
+def test_period_figures_are_kept_in_bounded_memory_and_match_numpy():
+    """A server runs for hours: the loop tallies its periods instead of keeping them."""
+    rng = np.random.default_rng(3)
+    periods = 0.001 + rng.normal(0.0, 2e-5, 50_000)
+    periods[::997] += 0.0015  # a late wake-up now and then
+    periods[5] = 0.05  # and one 50 ms stall, beyond the histogram
+    starts = 12.0 + np.concatenate([[0.0], np.cumsum(periods)])
+    tally = _PeriodTally(0.001)
+    for start in starts:
+        tally.add(float(start))
+    jitter_ms = np.abs(periods - 0.001) * 1e3
+    assert tally.periods == 50_000 and tally.over_2ms == np.sum(periods > 0.002) == 52
+    assert tally.last - tally.first == pytest.approx(periods.sum())
+    for q in (50, 99):
+        assert tally.jitter_percentile_ms(q) == pytest.approx(np.percentile(jitter_ms, q), abs=1e-4)
+    assert len(tally.bins) == 200_001
+
+
+def test_the_palpation_session_is_a_closed_loop_that_touches_only_where_it_presses():
+    """The ``palpate`` script repeats, so it must end where it starts, move through the air
+    at a hand's speed, and meet the skin only at the 12 sites and along the midline."""
+    scene = load_scene(SCENES / "back.toml")
+    t, p = palpation_trajectory(scene.anatomy)
+    assert np.array_equal(p[0], p[-1])
+    assert np.max(np.linalg.norm(np.diff(p, axis=0), axis=1)) / (t[1] - t[0]) <= 0.8  # m/s
+    pipeline = HapticPipeline(scene)
+    pipeline.reset(p[0])
+    touching = np.array([np.any(pipeline.contact(ti, pi)[0]) for ti, pi in zip(t, p, strict=True)])
+    assert np.count_nonzero(np.diff(touching.astype(int)) == 1) == 12 + 1
+    target = scene_target("palpate", scene)
+    period = t[-1]
+    for when in (0.5, 7.3, 20.0):
+        assert target(when + 2 * period) == pytest.approx(target(when), abs=1e-9)
+
+
 @pytest.mark.parametrize("mode", ["force", "combined"])
 def test_tensions_stay_in_limits_in_every_mode(mode):
     scene = load_scene(SCENES / "wall.toml")
@@ -514,7 +550,11 @@ def test_replay_plays_a_recording_back(cli, tmp_path):
     original = read_recording(rec).data
     rows = list(csv.DictReader(out.open()))
     y = np.array([float(r["y"]) for r in rows])
-    assert y[-1] == pytest.approx(original["y"][-1], abs=2e-4)
+    # The replay follows the recording's own clock: after 1000 ticks of 1 ms it is 1.000 s
+    # into it, which is its last row only if the recorded run had no late tick.
+    recorded_t = original["t"] - original["t"][0]
+    assert y[-1] == pytest.approx(np.interp(1.0, recorded_t, original["y"]), abs=2e-4)
+    assert np.ptp(y) > 0.04  # the push moved the finger 5 cm, and the replay shows it
 
 
 def test_protocol_document_matches_the_code():

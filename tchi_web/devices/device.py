@@ -184,13 +184,19 @@ class HapticDevice(ABC):
 
 
 def scripted_target(
-    script: str, start: Sequence[float], *, speed: float = 0.05, trajectory=None
+    script: str,
+    start: Sequence[float],
+    *,
+    speed: float = 0.05,
+    trajectory=None,
+    repeat: bool = False,
 ) -> Callable[[float], Vec]:
     """A target motion for the simulated finger: t (s) -> position (m).
 
     ``hold``: stay at the start. ``push``: the paper's Figure 7 experiment, moving +y at
     ``speed`` m/s with small unintended x/z motion (2 mm, 1 mm). ``trajectory``: follow
-    (t, positions) arrays, holding the last point.
+    (t, positions) arrays, holding the last point, or starting again from the first when
+    ``repeat`` (for a closed path, such as the palpation session).
     """
     s0 = tuple(float(c) for c in start)
     if script == "hold":
@@ -207,8 +213,11 @@ def scripted_target(
         return push
     if script == "trajectory":
         times, points = trajectory
+        duration = float(times[-1] - times[0])
 
         def follow(t: float) -> Vec:
+            if repeat and duration > 0.0:
+                t = times[0] + (t - times[0]) % duration
             return tuple(float(np.interp(t, times, points[:, k])) for k in range(3))  # type: ignore[return-value]
 
         return follow

@@ -39,7 +39,7 @@ from tchi_web.devices.link import LinkDevice, SerialTransport, UdpTransport
 from tchi_web.devices.recording import MODES, Recorder, ReplayDevice
 from tchi_web.haptics.scene import HapticPipeline, Scene
 
-__all__ = ["LoopStats", "Mode", "ServoLoop", "TickState", "open_device"]
+__all__ = ["LoopStats", "Mode", "ServoLoop", "TickState", "open_device", "scene_target"]
 
 Mode = Literal["force", "position", "combined"]
 STAGES = ("read", "kinematics", "contact", "map", "command", "record")
@@ -117,9 +117,26 @@ def realtime_priority(level: int = 40) -> str:
     return f"SCHED_FIFO {level}"
 
 
-def open_device(
-    uri: str, scene: Scene, *, rate_hz: float = 1000.0, script: str | None = None, trajectory=None
-) -> HapticDevice:
+def scene_target(
+    script: str, scene: Scene, *, speed: float = 0.05, rate_hz: float = 1000.0
+) -> Callable[[float], tuple[float, float, float]]:
+    """The simulated user's target motion for a script in a scene: t (s) -> position (m).
+
+    ``palpate`` is the scripted palpation session on the scene's back
+    (`palpation_trajectory`), repeated for as long as the device runs; the other scripts are
+    those of `scripted_target`, from the scene's start.
+    """
+    if script != "palpate":
+        return scripted_target(script, scene.start, speed=speed)
+    if scene.anatomy is None:
+        raise DeviceError("the palpate script needs a scene with the back")
+    from tchi_web.haptics.trajectory import palpation_trajectory
+
+    trajectory = palpation_trajectory(scene.anatomy, rate_hz=rate_hz)
+    return scripted_target("trajectory", scene.start, trajectory=trajectory, repeat=True)
+
+
+def open_device(uri: str, scene: Scene, *, rate_hz: float = 1000.0) -> HapticDevice:
     """The device behind a URI for a scene (see `tchi_web.devices.device`)."""
     kind, address, options = parse_device_uri(uri)
     g, hw, lim = scene.geometry, scene.hardware, scene.limits
@@ -127,19 +144,12 @@ def open_device(
         unknown = set(options) - {"script", "speed"}
         if unknown:
             raise DeviceError(f"device URI {uri!r}: unknown option {sorted(unknown)[0]!r}")
-        name = script or options.get("script", "hold")
+        name = options.get("script", "hold")
         try:
             speed = float(options.get("speed", 0.05))
         except ValueError:
             raise DeviceError(f"device URI {uri!r}: speed must be a number (m/s)") from None
-        if name == "palpate":
-            if scene.anatomy is None:
-                raise DeviceError("the palpate script needs a scene with the back")
-            from tchi_web.haptics.trajectory import palpation_trajectory
-
-            trajectory = palpation_trajectory(scene.anatomy, rate_hz=rate_hz)
-            name = "trajectory"
-        target = scripted_target(name, scene.start, speed=speed, trajectory=trajectory)
+        target = scene_target(name, scene, speed=speed, rate_hz=rate_hz)
         physics = FingerPhysics(g, hw, lim, scene.start, target)
         return SimulatedDevice(g, hw, lim, physics, rate_hz)
     if kind == "udp":
@@ -152,6 +162,47 @@ def open_device(
             raise DeviceError(f"device URI {uri!r}: baud must be a whole number") from None
         return LinkDevice(SerialTransport.open(address, baud), uri, g, hw, lim, rate_hz=rate_hz)
     return ReplayDevice(address, g, hw, lim, rate_hz)
+
+
+class _PeriodTally:
+    """Figures of a run's tick periods in bounded memory, however long it runs.
+
+    A histogram of the jitter |period - nominal| in 0.1 µs bins up to 20 ms (the last bin
+    holds everything longer), the count of periods over 2 ms, and the first and last start.
+    """
+
+    _BIN_S = 1e-7
+    _BINS = 200_001
+
+    def __init__(self, period_s: float):
+        self.period_s = period_s
+        self.bins = [0] * self._BINS
+        self.periods = 0
+        self.over_2ms = 0
+        self.first = self.last = 0.0
+        self._started = False
+
+    def add(self, start_s: float) -> None:
+        """Count the period ending at this tick start (perf_counter, s)."""
+        if not self._started:
+            self.first = self.last = start_s
+            self._started = True
+            return
+        period = start_s - self.last
+        self.last = start_s
+        self.periods += 1
+        self.over_2ms += period > 0.002
+        self.bins[min(int(abs(period - self.period_s) / self._BIN_S), self._BINS - 1)] += 1
+
+    def jitter_percentile_ms(self, q: float) -> float:
+        """The q-th percentile of the jitter (the middle of its bin), ms."""
+        rank = q / 100.0 * (self.periods - 1)
+        seen = 0
+        for i, count in enumerate(self.bins):
+            seen += count
+            if seen > rank:
+                return (i + 0.5) * self._BIN_S * 1e3
+        return (self._BINS - 0.5) * self._BIN_S * 1e3
 
 
 class ServoLoop:
@@ -255,7 +306,7 @@ class ServoLoop:
         gc.freeze()  # what exists now is never scanned again
         device, stats = self.device, self.stats
         stage_sum = dict.fromkeys(STAGES, 0.0)
-        starts: list[float] = []
+        tally = _PeriodTally(self.period)
         device.open()
         self.pipeline.reset(self.scene.start)
         clock = time.perf_counter
@@ -267,7 +318,7 @@ class ServoLoop:
                 if self.realtime:
                     self._wait(deadline)
                 start = clock()
-                starts.append(start)
+                tally.add(start)
                 self._starts[self._n_starts & 0xFFFF] = start
                 self._n_starts += 1
                 self._tick(start - t0, stage_sum)
@@ -287,7 +338,7 @@ class ServoLoop:
             sys.setswitchinterval(switch)
             if self.recorder is not None:
                 self.recorder.flush()
-        self._summarise(starts, stage_sum)
+        self._summarise(tally, stage_sum)
         return stats
 
     def recent_periods(self, seconds: float) -> np.ndarray:
@@ -461,16 +512,14 @@ class ServoLoop:
                 0,
             )
 
-    def _summarise(self, starts: list[float], stage_sum: dict[str, float]) -> None:
+    def _summarise(self, tally: _PeriodTally, stage_sum: dict[str, float]) -> None:
         s = self.stats
-        if len(starts) >= 2:
-            periods = np.diff(np.asarray(starts))
-            jitter = np.abs(periods - self.period) * 1e3
-            s.duration_s = starts[-1] - starts[0]
-            s.rate_hz = (len(starts) - 1) / s.duration_s if s.duration_s > 0 else 0.0
-            s.jitter_p50_ms = float(np.percentile(jitter, 50))
-            s.jitter_p99_ms = float(np.percentile(jitter, 99))
-            s.over_2ms = int(np.sum(periods > 0.002))
+        if tally.periods:
+            s.duration_s = tally.last - tally.first
+            s.rate_hz = tally.periods / s.duration_s if s.duration_s > 0 else 0.0
+            s.jitter_p50_ms = tally.jitter_percentile_ms(50)
+            s.jitter_p99_ms = tally.jitter_percentile_ms(99)
+            s.over_2ms = tally.over_2ms
         s.stage_us = {k: 1e6 * v / max(s.ticks, 1) for k, v in stage_sum.items()}
         link = self.device.status.stats
         s.link = link.as_dict()

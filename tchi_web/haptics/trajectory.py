@@ -110,8 +110,10 @@ def palpation_trajectory(
     """A scripted palpation session on the back, as a student would do it.
 
     At each candidate site (all 12 by default): come in from 20 mm off the skin, press to
-    ``depth_m`` in 0.25 s, rub in a 3 mm circle twice in 0.5 s, lift in 0.2 s; then sweep down
-    the midline from C7 to L5, 3 mm deep, feeling the spinous processes.
+    ``depth_m`` in 0.25 s, rub in a 3 mm circle twice in 0.5 s, lift in 0.2 s, and move 20 mm
+    off the skin to the next site (at most 0.8 m/s); then sweep down the midline from C7 to L5,
+    3 mm deep, feeling the spinous processes, lift 20 mm in 0.2 s and return, 80 mm over the
+    back, to the first site. The path is closed (it ends where it starts), so it can repeat.
 
     Returns:
         t: (N,) s, and positions: (N, 3) m, sampled at ``rate_hz``.
@@ -128,6 +130,9 @@ def palpation_trajectory(
         s = 0.5 - 0.5 * np.cos(np.pi * s)  # smooth start and stop
         return a + s[:, None] * (b - a)
 
+    def travel(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # in the air, at most 0.8 m/s
+        return ramp(a, b, max(0.3, 2.0 * float(np.linalg.norm(b - a))))
+
     parts = []
     names = list(anatomy.sites) if sites is None else list(sites)
     for name in names:
@@ -139,6 +144,8 @@ def palpation_trajectory(
         e2 = np.cross(normal, e1)
         angle = np.linspace(0.0, 4.0 * np.pi, round(0.5 * rate_hz), endpoint=False)
         rub = pressed + 0.003 * (np.sin(angle)[:, None] * e1 + (1 - np.cos(angle))[:, None] * e2)
+        if parts:
+            parts.append(travel(parts[-1][-1], out))
         parts += [ramp(out, pressed, 0.25), rub, ramp(rub[-1], out, 0.2)]
     marks = [anatomy.landmarks[label] for label in anatomy.landmarks]
     line = []
@@ -151,6 +158,11 @@ def palpation_trajectory(
     line = np.array(line)
     sweep = np.concatenate([ramp(line[i], line[i + 1], 0.0125) for i in range(len(line) - 1)])
     start = np.asarray(marks[0]["skin"]) + 0.02 * np.asarray(marks[0]["normal"])
-    parts += [ramp(start, line[0], 0.3), sweep]
+    end = np.asarray(marks[-1]["skin"]) + 0.02 * np.asarray(marks[-1]["normal"])
+    first = parts[0][0]
+    up = np.asarray(marks[-1]["normal"]) + np.asarray(anatomy.sites[names[0]]["normal"])
+    over = 0.5 * (end + first) + 0.08 * up / np.linalg.norm(up)  # clear of the back
+    parts += [travel(parts[-1][-1], start), ramp(start, line[0], 0.3), sweep]
+    parts += [ramp(sweep[-1], end, 0.2), travel(end, over), travel(over, first), first[None, :]]
     positions = np.concatenate(parts)
     return np.arange(len(positions)) * dt, positions
