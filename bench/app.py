@@ -2,7 +2,8 @@
 
 Starts the app on the default scene (the haptic back) on 127.0.0.1 with the simulated student
 palpating (the scripted session, repeated), and measures the servo loop's rate, period jitter
-and periods over 2 ms over ``--seconds`` in three phases:
+and periods over 2 ms over ``--seconds`` in three phases, after measuring the machine's floor
+(`bench/loop.py`'s ``machine_floor``: the loop's wait alone, before the app starts):
 
 1. no client (the baseline);
 2. ``--clients`` websocket clients in a process of their own, speaking viser's protocol and
@@ -31,6 +32,7 @@ import msgspec
 import numpy as np
 import websockets
 import zstandard
+from loop import machine_floor
 
 from tchi_web.app.server import TchiApp
 from tchi_web.haptics.scene import SCENES
@@ -157,6 +159,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=20.0, help="length of each phase, s")
     parser.add_argument("--clients", type=int, default=10, help="clients in the second phase")
     args = parser.parse_args()
+    floor = machine_floor(args.seconds)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -191,7 +194,8 @@ def main() -> None:
         print(
             f"  {name:>10}: rate {f['rate_hz']:.2f} Hz, jitter p50 {f['jitter_p50_ms']:.4f} ms, "
             f"p99 {f['jitter_p99_ms']:.4f} ms, periods over 2 ms "
-            f"{100 * f['over_2ms_share']:.3f}%"
+            f"{100 * f['over_2ms_share']:.3f}% ({f['over_2ms_share'] / max(floor, 1e-9):.2f}x "
+            "the machine floor)"
         )
     for name, f in phases[1:]:
         print(

@@ -14,6 +14,7 @@ import pytest
 from conftest import ROOT
 
 from tchi_web.devices.device import FingerPhysics, SimulatedDevice, scripted_target
+from tchi_web.devices.link import LinkDevice, UdpTransport, _now_us
 from tchi_web.devices.protocol import (
     Command,
     Fault,
@@ -141,6 +142,44 @@ def last_json(out):
     import json
 
     return json.loads(out.strip().splitlines()[-1])
+
+
+def test_a_frame_that_arrives_while_the_host_is_held_up_is_not_late_forever():
+    """The host can be held up between starting a read and receiving (a descheduled CPU); a
+    frame sent in that gap must not become the 'fastest' one that makes every later frame
+    late. Real UDP sockets; the device side sends during the hold-up."""
+    scene = load_scene(WALL)
+    device_side = UdpTransport.listen("127.0.0.1", 0)
+    port = device_side.sock.getsockname()[1]
+    sample = Sample((0, 0, 0), (0.22, 0.22, 0.22), 0, Status.ENABLED, Fault.NONE).pack()
+    seq = iter(range(1, 100))
+
+    def send() -> None:
+        device_side.send(encode(MessageType.SAMPLE, next(seq), _now_us(), sample), host_addr)
+
+    class HeldUp(UdpTransport):
+        hold = False
+
+        def receive(self):
+            if self.hold:
+                time.sleep(0.030)
+                send()
+                time.sleep(0.001)
+            return super().receive()
+
+    transport = HeldUp.connect("127.0.0.1", port)
+    host_addr = transport.sock.getsockname()
+    link = LinkDevice(transport, "udp://test", scene.geometry, scene.hardware, scene.limits)
+    transport.hold = True
+    assert link.read() is not None
+    transport.hold = False
+    for _ in range(20):
+        send()
+        time.sleep(0.002)
+        assert link.read() is not None
+    # Measured from the hold-up frame, all 20 would be 30 ms late; a stall of this machine
+    # can genuinely delay one or two.
+    assert transport.stats.received == 21 and transport.stats.late <= 2
 
 
 def test_driver_against_the_emulator_over_udp(emulator, tmp_path):

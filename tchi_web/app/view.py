@@ -91,7 +91,8 @@ class SceneView:
         g = scene.geometry
         centre = np.array([-0.45 * g.lx, 0.18, -0.45 * g.lz])
         server.initial_camera.look_at = tuple(centre)
-        server.initial_camera.position = tuple(centre + np.array([1.0, -1.05, 0.75]))
+        size = max(g.lx, g.lz) / 1.2  # the camera frames the base triangle, whatever its size
+        server.initial_camera.position = tuple(centre + size * np.array([1.0, -1.05, 0.75]))
         self._draw_objects()
         self._draw_base(scene.geometry)
         p = scene.start

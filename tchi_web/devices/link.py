@@ -226,8 +226,9 @@ class LinkDevice(HapticDevice):
         self.transport.close()
 
     def read(self) -> DeviceSample | None:
-        now = time.monotonic()
-        for frame in self.transport.receive():
+        frames = self.transport.receive()
+        now = time.monotonic()  # after receiving: a frame's arrival is never before its sending
+        for frame in frames:
             if frame.type != MessageType.SAMPLE:
                 continue
             try:
