@@ -502,7 +502,12 @@ def _serve_parser(sub: argparse._SubParsersAction) -> None:
         "and the scene live in the browser.",
     )
     p.add_argument("--scene", default=None, help="scene file (default scenes/back.toml)")
-    p.add_argument("--device", default="sim", help="device URI (default sim)")
+    p.add_argument(
+        "--device",
+        default=None,
+        help="device URI (default: the simulated fingertip; on a scene with the back, "
+        "sim?script=palpate, the scripted palpation session)",
+    )
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument(

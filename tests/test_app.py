@@ -69,7 +69,7 @@ def browser():
 
 @pytest.fixture(scope="module")
 def app():
-    app = TchiApp(SCENES / "back.toml", port=free_port(), instructor_token=TOKEN)
+    app = TchiApp(SCENES / "back.toml", device="sim", port=free_port(), instructor_token=TOKEN)
     app.start()
     yield app
     app.stop()
@@ -220,6 +220,48 @@ def test_dragging_the_hand_moves_the_finger_for_instructors_only(browser, app):
     )
     viewer.close()
     instructor.close()
+
+
+def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_over(browser):
+    """The README's first command shows live forces: on the back the default device is the
+    scripted palpation session; a drag takes the hand, "Resume" gives it back."""
+    live = TchiApp(SCENES / "back.toml", port=free_port(), instructor_token=TOKEN)
+    assert live.device == "sim?script=palpate"
+    live.start()
+    try:
+        wait_for(lambda: live.loop.state is not None, what="the loop's first state")
+        seen = []
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            st = live.loop.state
+            seen.append((st.position, st.in_contact, np.linalg.norm(st.rendered)))
+            time.sleep(0.05)
+        travel = np.ptp(np.array([s[0] for s in seen]), axis=0).max()
+        assert travel > 0.01  # the finger moves between sites
+        assert any(touch and force > 0.5 for _, touch, force in seen)  # and presses the skin
+        page = open_page(browser, live.url)
+        assert page.get_by_text("simulated student").is_visible()
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        page.wait_for_timeout(4000)  # the client fades the scene in
+        page.screenshot(path=str(SHOTS / "app_live.png"))
+        unlock(page)
+        mark = live.scene.anatomy.landmarks["T9"]
+        goal = np.array(mark["skin"]) + 0.05 * np.array(mark["normal"])
+        drag_target(page, goal)
+        wait_for(
+            lambda: np.linalg.norm(np.array(live.loop.state.position) - goal) < 0.003,
+            what="the finger held at the dragged point",
+        )
+        time.sleep(1.0)
+        assert np.linalg.norm(np.array(live.loop.state.position) - goal) < 0.003  # it stays
+        page.get_by_role("button", name="Resume the scripted session").click()
+        wait_for(
+            lambda: np.linalg.norm(np.array(live.loop.state.position) - goal) > 0.02,
+            what="the script taking the hand again",
+        )
+        page.close()
+    finally:
+        live.stop()
 
 
 def test_a_viewer_without_the_token_cannot_change_parameters(browser, app):

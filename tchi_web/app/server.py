@@ -46,6 +46,12 @@ __all__ = ["PAPER_POSE_LENGTHS", "TchiApp"]
 PAPER_POSE_LENGTHS = (0.4, 0.6, 1.0)
 PAPER_FORCES = ((0.1, 1.0, 0.2), (-0.5, -1.0, -0.5), (-0.3, -0.9, -0.2))
 QUANTITIES = ("feasible", "largest force", "inscribed radius", "condition number")
+SOURCES = {  # what drives the fingertip, by simulated script
+    "hold": "**simulated** (drag /tchi/target to move the hand)",
+    "push": "**simulated**, the paper's Figure 7 push (drag /tchi/target to take the hand)",
+    "palpate": "**simulated student** palpating the 12 sites and the midline, over and over "
+    "(drag /tchi/target to take the hand)",
+}
 
 
 class TchiApp:
@@ -53,7 +59,8 @@ class TchiApp:
 
     Args:
         scene_path: scene file.
-        device: device URI (see `tchi_web.devices.device`).
+        device: device URI (see `tchi_web.devices.device`); by default the simulated
+            fingertip, running the scripted palpation session on a scene with the back.
         host, port: where to serve (127.0.0.1 unless told otherwise).
         instructor_token: the token that unlocks the instructor role (random if None).
         update_hz: scene updates per second sent to browsers.
@@ -64,7 +71,7 @@ class TchiApp:
         self,
         scene_path: str | Path,
         *,
-        device: str = "sim",
+        device: str | None = None,
         host: str = "127.0.0.1",
         port: int = 8080,
         instructor_token: str | None = None,
@@ -74,7 +81,12 @@ class TchiApp:
         self.scene: Scene = load_scene(scene_path)
         self.token = instructor_token or secrets.token_urlsafe(9)
         self.update_hz = update_hz
-        self.simulated = parse_device_uri(device)[0] == "sim"
+        if device is None:  # live from the start: the simulated student palpates the back
+            device = "sim?script=palpate" if self.scene.anatomy is not None else "sim"
+        kind, _, options = parse_device_uri(device)
+        self.device = device
+        self.simulated = kind == "sim"
+        self.script = options.get("script", "hold") if self.simulated else None
         self.loop = LoopProcess(
             scene_path,
             device,
@@ -149,6 +161,10 @@ class TchiApp:
     def set_fingertip(self, position) -> None:
         """Where the simulated user's hand takes the finger, m."""
         self.loop.set_target(position)
+
+    def resume_script(self) -> None:
+        """Give the simulated hand back to its script after a drag."""
+        self.loop.release_hand()
 
     def show_paper_example(self, k: int) -> None:
         """The paper's example k (1-3): Lx 0.8, Lz 0.9, t_min 0, its pose and force."""
@@ -260,10 +276,13 @@ class TchiApp:
         for key in ("lx", "lz", "t_min", "t_max", "pulley"):
             h[key].on_update(lambda e, key=key: self._device_changed(e, key))
         with gui.add_folder("Fingertip"):
-            source = "simulated (drag /tchi/target)" if self.simulated else "device"
-            h["source"] = gui.add_markdown(f"Source: **{source}**")
+            h["source"] = gui.add_markdown(f"Source: {SOURCES.get(self.script, '**device**')}")
             h["position"] = gui.add_vector3("Position (m)", tuple(self.scene.start), step=0.001)
             controls.append(h["position"])
+            if self.script in ("push", "palpate"):
+                h["resume"] = gui.add_button("Resume the scripted session")
+                h["resume"].on_click(self._resume)
+                controls.append(h["resume"])
         h["position"].on_update(self._position_changed)
         with gui.add_folder("Force"):
             h["force_source"] = gui.add_dropdown(
@@ -360,6 +379,11 @@ class TchiApp:
         self.set_fingertip(event.target.value)
         if self.view.target is not None:
             self.view.target.position = event.target.value
+
+    def _resume(self, event) -> None:
+        if self._refuse(event):
+            return
+        self.resume_script()
 
     def _target_moved(self, event) -> None:
         """The simulated user's hand dragged in a page: instructors only."""

@@ -89,10 +89,12 @@ class SceneView:
         # The base is up: a TCHI above a patient lying prone, the back facing the base.
         api.set_up_direction("-y")
         g = scene.geometry
-        centre = np.array([-0.45 * g.lx, 0.18, -0.45 * g.lz])
+        # The camera frames the whole base triangle left of the GUI panel, whatever its size,
+        # looking up at it from below the patient's right side.
+        centre = np.array([-0.62 * g.lx, 0.2, -0.28 * g.lz])
+        size = max(g.lx, g.lz) / 1.2
         server.initial_camera.look_at = tuple(centre)
-        size = max(g.lx, g.lz) / 1.2  # the camera frames the base triangle, whatever its size
-        server.initial_camera.position = tuple(centre + size * np.array([1.0, -1.05, 0.75]))
+        server.initial_camera.position = tuple(centre + size * np.array([0.75, -0.95, 0.75]))
         self._draw_objects()
         self._draw_base(scene.geometry)
         p = scene.start

@@ -176,8 +176,9 @@ class HapticDevice(ABC):
     def advance(self, dt: float) -> None:  # noqa: B027 - only simulated devices have time
         """Let a simulated device's world move on by dt, s (no-op for real devices)."""
 
-    def set_target(self, position: Sequence[float]) -> None:  # noqa: B027
-        """Where a simulated user's finger wants to be, m (no-op for real devices)."""
+    def set_target(self, position: Sequence[float] | None) -> None:  # noqa: B027
+        """Where a simulated user's finger wants to be, m, or None to give it back to its
+        script (no-op for real devices)."""
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -361,7 +362,7 @@ class SimulatedDevice(HapticDevice):
     def advance(self, dt: float) -> None:
         self.physics.step(dt)
 
-    def set_target(self, position: Sequence[float]) -> None:
+    def set_target(self, position: Sequence[float] | None) -> None:
         self.physics.hold_target(position)
 
 

@@ -6,7 +6,7 @@ device and `ServoLoop` in a spawned child process: it publishes every tick into 
 (a seqlock-protected array of doubles, plus the ring of tick start times) and takes commands
 (target, geometry, limits, strategy, pose) from a queue it polls every 20 ticks. It offers the
 parts of `ServoLoop` the app uses: ``state``, ``stats``, ``target``, ``period``,
-``recent_periods``, ``set_target``, ``start`` and ``stop``.
+``recent_periods``, ``set_target``, ``release_hand``, ``start`` and ``stop``.
 """
 
 from __future__ import annotations
@@ -53,6 +53,8 @@ def _child(scene_path, uri, mode, rate_hz, state, seq, starts, count, commands, 
             loop.stop_event.set()
         elif kind == "target":
             loop.set_target(args[0])
+        elif kind == "release":
+            loop.release_hand()
         elif kind == "geometry":
             scene.geometry = device.geometry = Geometry(*args)
             if hasattr(device, "physics"):
@@ -191,6 +193,9 @@ class LoopProcess:
     def set_target(self, position: Sequence[float]) -> None:
         self.target = tuple(float(c) for c in position)
         self.command("target", self.target)
+
+    def release_hand(self) -> None:
+        self.command("release")
 
     def _read(self) -> list[float]:
         for _ in range(100):

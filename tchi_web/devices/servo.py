@@ -271,6 +271,10 @@ class ServoLoop:
         self.target = (float(position[0]), float(position[1]), float(position[2]))
         self.device.set_target(self.target)
 
+    def release_hand(self) -> None:
+        """Give a simulated user's hand back to its script (after `set_target`)."""
+        self.device.set_target(None)
+
     def reset_ramp(self) -> None:
         """Start the force ramp-in again (after a fault)."""
         self._gain, self._armed = 0.0, False
