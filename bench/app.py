@@ -26,13 +26,18 @@ import asyncio
 import multiprocessing
 import shutil
 import socket
+import sys
 import time
+from pathlib import Path
 
 import msgspec
 import numpy as np
 import websockets
 import zstandard
 from loop import machine_floor
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from conftest import CHROMIUM_FLAGS
 
 from tchi_web.app.server import TchiApp
 from tchi_web.haptics.scene import SCENES
@@ -96,16 +101,6 @@ def crowd(url: str, seconds: float, n: int, pipe) -> None:
     pipe.send(counts)
 
 
-CHROMIUM_FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 DRAWN = """seconds => new Promise(resolve => {
   const t0 = performance.now();
   let frames = 0;

@@ -1,4 +1,5 @@
-"""Shared helpers: run the real ``tchi-web`` command in a subprocess."""
+"""Shared helpers: run the real ``tchi-web`` command in a subprocess; Debian's chromium's flags
+(also used by ``bench/app.py``)."""
 
 import json
 import subprocess
@@ -8,6 +9,21 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
+# Headless Debian chromium with software WebGL, never a downloaded browser.
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    # viser drains its messages in animation frames: keep background pages rendering too.
+    "--disable-renderer-backgrounding",
+    "--disable-background-timer-throttling",
+    "--disable-backgrounding-occluded-windows",
+]
 
 
 class Run:

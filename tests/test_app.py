@@ -12,27 +12,13 @@ import time
 
 import numpy as np
 import pytest
-from conftest import ROOT
+from conftest import CHROMIUM_FLAGS, ROOT
 
 from tchi_web.app.server import TchiApp
 from tchi_web.haptics.scene import SCENES
 
 playwright = pytest.importorskip("playwright.sync_api")
 
-CHROMIUM_FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    # viser drains its messages in animation frames: keep background pages rendering too.
-    "--disable-renderer-backgrounding",
-    "--disable-background-timer-throttling",
-    "--disable-backgrounding-occluded-windows",
-]
 SHOTS = ROOT / "out" / "screenshots"
 TOKEN = "test-token"
 NODES = [
