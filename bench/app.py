@@ -34,7 +34,7 @@ import msgspec
 import numpy as np
 import websockets
 import zstandard
-from loop import machine_floor
+from loop import machine_floor, versus_floor
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from conftest import CHROMIUM_FLAGS
@@ -189,8 +189,7 @@ def main() -> None:
         print(
             f"  {name:>10}: rate {f['rate_hz']:.2f} Hz, jitter p50 {f['jitter_p50_ms']:.4f} ms, "
             f"p99 {f['jitter_p99_ms']:.4f} ms, periods over 2 ms "
-            f"{100 * f['over_2ms_share']:.3f}% ({f['over_2ms_share'] / max(floor, 1e-9):.2f}x "
-            "the machine floor)"
+            f"{100 * f['over_2ms_share']:.3f}% ({versus_floor(f['over_2ms_share'], floor)})"
         )
     for name, f in phases[1:]:
         print(

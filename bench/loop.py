@@ -25,7 +25,7 @@ import threading
 import time
 from pathlib import Path
 
-from tchi_web.devices.servo import ServoLoop, _PeriodTally, open_device, realtime_priority
+from tchi_web.devices.servo import ServoLoop, _PeriodTally, open_device
 from tchi_web.haptics.scene import SCENES, load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,18 +37,18 @@ def machine_floor(seconds: float) -> float:
     scene = load_scene(SCENES / "wall.toml")
     loop = ServoLoop(open_device("sim", scene), scene)  # only its wait is used
     tally = _PeriodTally(loop.period)
-    longest = [0.0]
+    longest = 0.0
 
     def spin() -> None:
-        fifo = realtime_priority() != "normal"
-        loop._spin_s = 0.00015 if fifo else 0.0006
+        nonlocal longest
+        loop._take_priority()  # the loop's own priority and spin margin
         gc.freeze()
         deadline = last = time.perf_counter()
         for _ in range(round(seconds / loop.period)):
             loop._wait(deadline)
             now = time.perf_counter()
             tally.add(now)
-            longest[0] = max(longest[0], now - last)
+            longest = max(longest, now - last)
             last = now
             deadline += loop.period
 
@@ -60,9 +60,16 @@ def machine_floor(seconds: float) -> float:
         f"machine floor ({seconds:g} s of the loop's wait with no work): rate "
         f"{tally.periods / (tally.last - tally.first):.2f} Hz, periods over 2 ms "
         f"{tally.over_2ms} of {tally.periods} ({100 * share:.3f}%), longest "
-        f"{1e3 * longest[0]:.1f} ms"
+        f"{1e3 * longest:.1f} ms"
     )
     return share
+
+
+def versus_floor(share: float, floor: float) -> str:
+    """A share of periods over 2 ms as a ratio to the machine floor's."""
+    if floor == 0.0:
+        return "the machine floor had none"
+    return f"{share / floor:.2f}x the machine floor"
 
 
 def run(scene_name: str, script: str, seconds: float, floor: float) -> None:
@@ -102,7 +109,7 @@ def run(scene_name: str, script: str, seconds: float, floor: float) -> None:
     print(
         f"  periods over 2 ms: {stats.over_2ms} of {periods} "
         f"({100 * stats.over_2ms / periods:.3f}%; target < 0.1%; "
-        f"{stats.over_2ms / periods / max(floor, 1e-9):.2f}x the machine floor), missed deadlines "
+        f"{versus_floor(stats.over_2ms / periods, floor)}), missed deadlines "
         f"{stats.missed}, stale samples {stats.stale}, link lost {stats.link_lost}"
     )
     print(f"  link: {stats.link}")

@@ -305,8 +305,7 @@ class ServoLoop:
         """Run until ``duration_s`` elapses, `stop` is called or the link is lost."""
         switch = sys.getswitchinterval()
         sys.setswitchinterval(min(switch, 0.0005))
-        self.stats.priority = realtime_priority()
-        self._spin_s = 0.00015 if self.stats.priority != "normal" else 0.0006
+        self._take_priority()
         gc.freeze()  # what exists now is never scanned again
         device, stats = self.device, self.stats
         stage_sum = dict.fromkeys(STAGES, 0.0)
@@ -351,6 +350,11 @@ class ServoLoop:
         end = self._n_starts
         idx = np.arange(end - n, end) & 0xFFFF
         return np.diff(self._starts[idx])
+
+    def _take_priority(self) -> None:
+        """Ask for SCHED_FIFO for the calling thread; spin less before deadlines if granted."""
+        self.stats.priority = realtime_priority()
+        self._spin_s = 0.00015 if self.stats.priority != "normal" else 0.0006
 
     def _wait(self, deadline: float) -> None:
         """Sleep to just before the deadline, then spin the rest.
