@@ -18,14 +18,15 @@ Run: python bench/loop.py [--seconds 60]
 from __future__ import annotations
 
 import argparse
-import gc
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
-from tchi_web.devices.servo import ServoLoop, _PeriodTally, open_device
+from tchi_web.devices.realtime import PeriodTally, realtime_section
+from tchi_web.devices.registry import open_device
+from tchi_web.devices.servo import ServoLoop
 from tchi_web.haptics.scene import SCENES, load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,30 +37,30 @@ def machine_floor(seconds: float) -> float:
     periods over 2 ms."""
     scene = load_scene(SCENES / "wall.toml")
     loop = ServoLoop(open_device("sim", scene), scene)  # only its wait is used
-    tally = _PeriodTally(loop.period)
+    tally = PeriodTally(loop.period)
     longest = 0.0
 
     def spin() -> None:
         nonlocal longest
-        loop._take_priority()  # the loop's own priority and spin margin
-        gc.freeze()
-        deadline = last = time.perf_counter()
-        for _ in range(round(seconds / loop.period)):
-            loop._wait(deadline)
-            now = time.perf_counter()
-            tally.add(now)
-            longest = max(longest, now - last)
-            last = now
-            deadline += loop.period
+        loop.take_priority()  # the loop's own priority and spin margin
+        with realtime_section():  # and its switch interval and frozen objects
+            deadline = last = time.perf_counter()
+            for _ in range(round(seconds / loop.period)):
+                loop.wait(deadline)
+                now = time.perf_counter()
+                tally.add(now)
+                longest = max(longest, now - last)
+                last = now
+                deadline += loop.period
 
     thread = threading.Thread(target=spin, name="floor")
     thread.start()
     thread.join()
-    share = tally.over_2ms / tally.periods
+    share = tally.over_budget / tally.periods
     print(
         f"machine floor ({seconds:g} s of the loop's wait with no work): rate "
         f"{tally.periods / (tally.last - tally.first):.2f} Hz, periods over 2 ms "
-        f"{tally.over_2ms} of {tally.periods} ({100 * share:.3f}%), longest "
+        f"{tally.over_budget} of {tally.periods} ({100 * share:.3f}%), longest "
         f"{1e3 * longest:.1f} ms"
     )
     return share

@@ -1,12 +1,13 @@
 """The ``tchi-web`` command line.
 
-Every command reports bad input as one line on stderr and exit status 2, never a traceback.
+Every command reports bad input (a `TchiError`: a bad argument, scene, trajectory, recording or
+device) as one line on stderr and exit status 2, never a traceback. Anything else is a bug: it
+keeps its traceback and exits 1.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import os
@@ -19,6 +20,7 @@ from tchi_web.core import (
     STRATEGIES,
     Geometry,
     HardwareSpec,
+    TchiError,
     TensionLimits,
     check_force,
     forward_kinematics,
@@ -27,9 +29,11 @@ from tchi_web.core import (
     map_force,
     statics_jacobian,
 )
+from tchi_web.devices.device import SCRIPTS
+from tchi_web.devices.recording import MODES
 
 
-class UsageError(Exception):
+class UsageError(TchiError):
     """Bad command-line input: reported as one line on stderr, exit status 2."""
 
 
@@ -178,7 +182,7 @@ def _inspect_parser(sub: argparse._SubParsersAction) -> None:
         description="Load and validate a scene and summarise it: device, limits, objects, "
         "triangles, landmarks and where contact forces cannot be rendered.",
     )
-    p.add_argument("--scene", required=True, help="scene file (.toml)")
+    p.add_argument("--scene", default=None, help="scene file (default: the bundled back)")
     p.add_argument(
         "--force",
         type=_number,
@@ -192,16 +196,14 @@ def _inspect_parser(sub: argparse._SubParsersAction) -> None:
 def _inspect(args: argparse.Namespace) -> int:
     from tchi_web.haptics.scene import load_scene
 
+    args.scene = _scene_path(args.scene)
     scene = load_scene(args.scene)
     feasibility = scene.contact_feasibility(args.force)
     objects = []
     for obj in scene.objects:
-        entry = {
-            "name": obj.name,
-            "type": obj.kind,
-            "triangles": 0 if obj.mesh is None else len(obj.mesh.faces),
-        }
-        entry.update({f"{k}_triangles": len(m.faces) for k, m in obj.extra.items()})
+        drawn = obj.triangles()
+        entry: dict = {"name": obj.name, "type": obj.type, "triangles": drawn.pop(obj.name, 0)}
+        entry.update({f"{k.replace('/', '_')}_triangles": n for k, n in drawn.items()})
         if obj.name in feasibility:
             entry["contact_feasible_share"] = float(feasibility[obj.name].mean())
         objects.append(entry)
@@ -265,34 +267,45 @@ def _simulate_parser(sub: argparse._SubParsersAction) -> None:
         "simulate",
         help="run the haptic pipeline offline along a fingertip trajectory",
         description="Render contact forces and map them into the tension limits along a "
-        "trajectory CSV (header t,x,y,z in s and m), as fast as possible.",
+        "trajectory CSV (header t,x,y,z in s and m), as fast as possible; write the rows a "
+        "recording holds.",
     )
     p.add_argument("--scene", required=True, help="scene file (.toml)")
     p.add_argument("--trajectory", required=True, help="input CSV with header t,x,y,z")
-    p.add_argument("--out", required=True, help="output CSV")
+    p.add_argument(
+        "--out", required=True, help="output: .csv, or .tchi (a recording, as `run` writes)"
+    )
     p.set_defaults(run=_simulate)
 
 
 def _simulate(args: argparse.Namespace) -> int:
+    from tchi_web.devices.recording import Recorder, Recording, TickState
     from tchi_web.haptics.scene import HapticPipeline, load_scene
-    from tchi_web.haptics.trajectory import SIMULATE_COLUMNS, read_trajectory, step_row
+    from tchi_web.haptics.trajectory import TrajectoryError, read_trajectory
 
     scene = load_scene(args.scene)
     samples = read_trajectory(args.trajectory)
     pipeline = HapticPipeline(scene)
     pipeline.reset(samples[0][2])
-    rows = []
-    for line, t, position in samples:
+    ticks = []
+    for k, (line, t, position) in enumerate(samples, start=1):
         try:
-            rows.append(step_row(pipeline.step(t, position)))
-        except ValueError as exc:
-            raise ValueError(f"{args.trajectory}: line {line}: {exc}") from None
-    with open(args.out, "w", newline="") as out:
-        writer = csv.writer(out)
-        writer.writerow(SIMULATE_COLUMNS)
-        writer.writerows(rows)
-    contact = sum(1 for r in rows if r[-4] == 1)
-    print(f"{len(rows)} steps -> {args.out} ({contact} in contact)")
+            step = pipeline.step(t, position)
+        except TchiError as exc:
+            raise TrajectoryError(f"{args.trajectory}: line {line}: {exc}") from None
+        L = inverse_kinematics(scene.geometry, step.position).tolist()
+        ticks.append(TickState(step=step, lengths=(L[0], L[1], L[2]), seq=k))
+    objects = [o.name for o in scene.objects]
+    meta = {"scene": str(args.scene), "device": "simulate", "trajectory": str(args.trajectory)}
+    if str(args.out).endswith(".tchi"):
+        recorder = Recorder(args.out, objects=objects, meta=meta)
+        for tick in ticks:
+            recorder.append(tick)
+        recorder.close()
+    else:
+        Recording.from_ticks(ticks, objects, meta).to_csv(args.out)
+    contact = sum(tick.step.in_contact for tick in ticks)
+    print(f"{len(ticks)} steps -> {args.out} ({contact} in contact)")
     return 0
 
 
@@ -310,7 +323,7 @@ def _run_parser(sub: argparse._SubParsersAction) -> None:
         "replay://FILE (default sim)",
     )
     p.add_argument("--scene", default=None, help="scene file (default scenes/back.toml)")
-    p.add_argument("--mode", choices=("force", "position", "combined"), default="force")
+    p.add_argument("--mode", choices=MODES, default="force")
     p.add_argument(
         "--target",
         default=None,
@@ -349,7 +362,8 @@ def _run(args: argparse.Namespace) -> int:
     import tempfile
 
     from tchi_web.devices.recording import Recorder, read_recording
-    from tchi_web.devices.servo import ServoLoop, open_device
+    from tchi_web.devices.registry import open_device
+    from tchi_web.devices.servo import ServoLoop
     from tchi_web.haptics.scene import load_scene
 
     scene = load_scene(_scene_path(args.scene))
@@ -363,7 +377,8 @@ def _run(args: argparse.Namespace) -> int:
         path = args.out
         if str(path).endswith(".csv"):
             csv_out = path
-            path = tempfile.mktemp(suffix=".tchi", dir=os.path.dirname(os.path.abspath(path)))
+            fd, path = tempfile.mkstemp(suffix=".tchi", dir=os.path.dirname(os.path.abspath(path)))
+            os.close(fd)
         recorder = Recorder(
             path,
             objects=[o.name for o in scene.objects],
@@ -387,7 +402,7 @@ def _run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, previous)
         if recorder is not None:
             recorder.close()
-    if csv_out is not None:
+    if csv_out is not None and recorder is not None:
         read_recording(recorder.path).to_csv(csv_out)
         os.unlink(recorder.path)
     summary = stats.as_dict()
@@ -423,7 +438,7 @@ def _emulate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scene", default=None, help="scene file for geometry, limits, start")
     p.add_argument(
         "--script",
-        choices=("hold", "push", "palpate"),
+        choices=SCRIPTS,
         default="hold",
         help="what the simulated user does (default hold)",
     )
@@ -435,11 +450,10 @@ def _emulate_parser(sub: argparse._SubParsersAction) -> None:
 
 def _emulate(args: argparse.Namespace) -> int:
     import signal
-    from urllib.parse import urlparse
 
-    from tchi_web.devices.device import FingerPhysics
-    from tchi_web.devices.link import DeviceEmulator, SerialTransport, UdpTransport, open_pty
-    from tchi_web.devices.servo import scene_target
+    from tchi_web.devices.device import FingerPhysics, scene_target
+    from tchi_web.devices.link import DeviceEmulator
+    from tchi_web.devices.registry import DeviceError, listen_transport, parse_device_uri
     from tchi_web.haptics.scene import load_scene
 
     scene = load_scene(_scene_path(args.scene))
@@ -452,27 +466,16 @@ def _emulate(args: argparse.Namespace) -> int:
         scene.start,
         scene_target(args.script, scene),
     )
-    uri = urlparse(args.listen)
-    if uri.scheme == "udp" and uri.hostname and uri.port is not None:
-        try:
-            transport = UdpTransport.listen(uri.hostname, uri.port)
-        except OSError as exc:
-            raise UsageError(f"tchi-web emulate: cannot listen on {args.listen} ({exc})") from None
-        address = transport.address
-    elif args.listen == "serial://pty":
-        master, path = open_pty()
-        transport, address = SerialTransport(fd=master), f"serial://{path}"
-    else:
-        raise UsageError(
-            f"tchi-web emulate: --listen must be udp://HOST:PORT or serial://pty, "
-            f"got {args.listen!r}"
-        )
+    try:
+        transport, address = listen_transport(args.listen)
+    except DeviceError as exc:
+        raise UsageError(f"tchi-web emulate: --listen: {exc}") from None
     monitor = None
     if args.monitor:
-        m = urlparse(args.monitor)
-        if m.scheme != "udp" or not m.hostname or not m.port:
+        uri = parse_device_uri(args.monitor)
+        if uri.scheme != "udp":
             raise UsageError("tchi-web emulate: --monitor must be udp://HOST:PORT")
-        monitor = (m.hostname, m.port)
+        monitor = uri.host_port()
     emulator = DeviceEmulator(
         transport,
         physics,
@@ -515,7 +518,7 @@ def _serve_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="token that unlocks the instructor role (default: random, printed)",
     )
-    p.add_argument("--mode", choices=("force", "position", "combined"), default="force")
+    p.add_argument("--mode", choices=MODES, default="force")
     p.set_defaults(run=_serve)
 
 
@@ -587,7 +590,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as exc:
         print(exc, file=sys.stderr)
         return 2
-    except ValueError as exc:  # bad values: UnreachableError, SingularPoseError, limits...
+    except TchiError as exc:  # bad input: a scene, a device, unreachable lengths, limits...
         print(f"tchi-web: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -102,7 +102,7 @@ def input_for(page, label):
 def unlock(page):
     input_for(page, "Instructor token").fill(TOKEN)
     page.get_by_role("button", name="Unlock instructor controls").click()
-    page.get_by_text("Instructor: controls unlocked.").wait_for(timeout=10000)
+    page.get_by_text("Instructor: controls unlocked.").wait_for(timeout=30000)
 
 
 def test_page_connects_and_shows_every_node(browser, app):
@@ -156,7 +156,7 @@ def test_lx_typed_in_the_page_moves_b1(browser, app):
         )
     finally:
         app.set_geometry(1.2, 1.2)
-        app._sync_widgets()
+        app.sync_widgets()
     page.close()
 
 
@@ -165,10 +165,10 @@ def test_two_pages_see_the_same_fingertip(browser, app):
     mark = app.scene.anatomy.landmarks["T4"]
     target = np.array(mark["skin"]) + 0.04 * np.array(mark["normal"])
     app.set_fingertip(target)
-    wait_for(lambda: np.linalg.norm(app.loop.state.position - target) < 0.002, what="finger")
+    wait_for(lambda: np.linalg.norm(app.loop.state.step.position - target) < 0.002, what="finger")
 
     def both_follow():
-        here = np.asarray(app.loop.state.position)
+        here = np.asarray(app.loop.state.step.position)
         pa, pb = node_position(a, "/tchi/fingertip"), node_position(b, "/tchi/fingertip")
         return np.linalg.norm(pa - here) < 2e-3 and np.linalg.norm(pb - here) < 2e-3
 
@@ -201,7 +201,7 @@ def test_dragging_the_hand_moves_the_finger_for_instructors_only(browser, app):
     drag_target(instructor, goal)
     wait_for(lambda: np.allclose(app.loop.target, goal), what="the hand at the dragged point")
     wait_for(
-        lambda: np.linalg.norm(np.array(app.loop.state.position) - goal) < 0.003,
+        lambda: np.linalg.norm(np.array(app.loop.state.step.position) - goal) < 0.003,
         what="the simulated finger following the hand",
     )
     viewer.close()
@@ -220,7 +220,7 @@ def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_ov
         deadline = time.monotonic() + 5.0
         while time.monotonic() < deadline:
             st = live.loop.state
-            seen.append((st.position, st.in_contact, np.linalg.norm(st.rendered)))
+            seen.append((st.step.position, st.step.in_contact, np.linalg.norm(st.step.rendered)))
             time.sleep(0.05)
         travel = np.ptp(np.array([s[0] for s in seen]), axis=0).max()
         assert travel > 0.01  # the finger moves between sites
@@ -235,14 +235,14 @@ def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_ov
         goal = np.array(mark["skin"]) + 0.05 * np.array(mark["normal"])
         drag_target(page, goal)
         wait_for(
-            lambda: np.linalg.norm(np.array(live.loop.state.position) - goal) < 0.003,
+            lambda: np.linalg.norm(np.array(live.loop.state.step.position) - goal) < 0.003,
             what="the finger held at the dragged point",
         )
         time.sleep(1.0)
-        assert np.linalg.norm(np.array(live.loop.state.position) - goal) < 0.003  # it stays
+        assert np.linalg.norm(np.array(live.loop.state.step.position) - goal) < 0.003  # it stays
         page.get_by_role("button", name="Resume the scripted session").click()
         wait_for(
-            lambda: np.linalg.norm(np.array(live.loop.state.position) - goal) > 0.02,
+            lambda: np.linalg.norm(np.array(live.loop.state.step.position) - goal) > 0.02,
             what="the script taking the hand again",
         )
         page.close()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from tchi_web.devices.device import FingerPhysics, SimulatedDevice, scripted_target
+from tchi_web.devices.device import FingerPhysics, SimulatedDevice, scene_target, scripted_target
 from tchi_web.devices.link import LinkDevice, UdpTransport, _now_us
 from tchi_web.devices.protocol import (
     Command,
@@ -27,8 +27,10 @@ from tchi_web.devices.protocol import (
     decode,
     encode,
 )
-from tchi_web.devices.recording import ROW, read_recording
-from tchi_web.devices.servo import ServoLoop, _PeriodTally, scene_target
+from tchi_web.devices.realtime import PeriodTally
+from tchi_web.devices.recording import ROW_DTYPE, read_recording
+from tchi_web.devices.registry import parse_device_uri
+from tchi_web.devices.servo import ServoLoop
 from tchi_web.haptics.scene import SCENES, HapticPipeline, load_scene
 from tchi_web.haptics.trajectory import palpation_trajectory
 
@@ -149,13 +151,13 @@ def test_a_frame_that_arrives_while_the_host_is_held_up_is_not_late_forever():
     frame sent in that gap must not become the 'fastest' one that makes every later frame
     late. Real UDP sockets; the device side sends during the hold-up."""
     scene = load_scene(WALL)
-    device_side = UdpTransport.listen("127.0.0.1", 0)
-    port = device_side.sock.getsockname()[1]
+    device_side, address = UdpTransport.listen(parse_device_uri("udp://127.0.0.1:0"))
     sample = Sample((0, 0, 0), (0.22, 0.22, 0.22), 0, Status.ENABLED, Fault.NONE).pack()
     seq = iter(range(1, 100))
 
     def send() -> None:
-        device_side.send(encode(MessageType.SAMPLE, next(seq), _now_us(), sample), host_addr)
+        device_side.peer = host_addr
+        device_side.send(encode(MessageType.SAMPLE, next(seq), _now_us(), sample))
 
     class HeldUp(UdpTransport):
         hold = False
@@ -167,7 +169,7 @@ def test_a_frame_that_arrives_while_the_host_is_held_up_is_not_late_forever():
                 time.sleep(0.001)
             return super().receive()
 
-    transport = HeldUp.connect("127.0.0.1", port)
+    transport = HeldUp.connect(parse_device_uri(address))
     host_addr = transport.sock.getsockname()
     link = LinkDevice(transport, "udp://test", scene.geometry, scene.hardware, scene.limits)
     transport.hold = True
@@ -381,7 +383,7 @@ def test_recording_cut_by_sigkill_reads_back(tmp_path):
     )
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:  # wait until half a second is on disk
-        if rec.exists() and rec.stat().st_size > 600 * ROW.size:
+        if rec.exists() and rec.stat().st_size > 600 * ROW_DTYPE.itemsize:
             break
         time.sleep(0.01)
     seen = read_recording(rec)
@@ -418,9 +420,9 @@ def test_paper_figure_7_reproduced(cli, tmp_path):
     rows = list(csv.DictReader(out.open()))
     col = {
         k: np.array([float(r[k]) for r in rows])
-        for k in ("t_ms", "x", "y", "z", "fr_x", "fr_y", "fr_z", "t1", "t2", "t3")
+        for k in ("t", "x", "y", "z", "fr_x", "fr_y", "fr_z", "t1", "t2", "t3")
     }
-    assert len(rows) == 3000 and 2990 <= col["t_ms"][-1] <= 3300  # wall-clock ms; load may lag
+    assert len(rows) == 3000 and col["t"][-1] >= 2.99  # s since the start, one row a tick
     # Positions (7a): mostly +y with small unintended x/z motion.
     assert np.ptp(col["y"]) > 0.1 and np.ptp(col["x"]) < 0.01 and np.ptp(col["z"]) < 0.01
     # Forces (7b): f_y grows steeply negative at the wall, towards the user (feasible).
@@ -456,14 +458,14 @@ def test_force_ramps_in_and_never_slams_a_finger_that_starts_inside():
             physics.hold_target(skin - 0.001 * normal)
         loop._tick(i * 1e-3, stage)
         gains.append(loop.state.gain)
-        desired.append(np.linalg.norm(loop.state.desired))
+        desired.append(np.linalg.norm(loop.state.step.desired))
     gains = np.array(gains)
     assert desired[0] > 3.0 and np.all(gains[:300] == 0.0)  # inside and pushing: no force yet
     armed = int(np.argmax(gains > 0))
     assert armed > 300 and desired[armed] < 1.0  # the ramp starts once the force is small
     assert np.all(np.diff(gains) <= 1e-3 / 0.5 + 1e-12)  # never faster than 1/ramp_s per s
     assert gains[-1] == 1.0
-    assert np.linalg.norm(loop.state.rendered) > 0.2  # and then the back is felt
+    assert np.linalg.norm(loop.state.step.rendered) > 0.2  # and then the back is felt
 
 
 def test_position_control_guides_the_finger_to_a_landmark():
@@ -485,7 +487,9 @@ def test_position_control_guides_the_finger_to_a_landmark():
     # The user's hand holds still at the start; the cables pull the finger towards T10.
     moved = np.linalg.norm(start - target) - np.linalg.norm(physics.x - target)
     assert moved > 0.015
-    assert loop.state.feasible and np.all(np.array(loop.state.tensions) >= scene.limits.t_min)
+    assert loop.state.step.feasible and np.all(
+        np.array(loop.state.step.tensions) >= scene.limits.t_min
+    )
 
 
 def test_period_figures_are_kept_in_bounded_memory_and_match_numpy():
@@ -495,11 +499,11 @@ def test_period_figures_are_kept_in_bounded_memory_and_match_numpy():
     periods[::997] += 0.0015  # a late wake-up now and then
     periods[5] = 0.05  # and one 50 ms stall, beyond the histogram
     starts = 12.0 + np.concatenate([[0.0], np.cumsum(periods)])
-    tally = _PeriodTally(0.001)
+    tally = PeriodTally(0.001)
     for start in starts:
         tally.add(float(start))
     jitter_ms = np.abs(periods - 0.001) * 1e3
-    assert tally.periods == 50_000 and tally.over_2ms == np.sum(periods > 0.002) == 52
+    assert tally.periods == 50_000 and tally.over_budget == np.sum(periods > 0.002) == 52
     assert tally.last - tally.first == pytest.approx(periods.sum())
     for q in (50, 99):
         assert tally.jitter_percentile_ms(q) == pytest.approx(np.percentile(jitter_ms, q), abs=1e-4)
@@ -533,10 +537,10 @@ def test_tensions_stay_in_limits_in_every_mode(mode):
     stage = dict.fromkeys(("read", "kinematics", "contact", "map", "command", "record"), 0.0)
     for i in range(2500):
         loop._tick(i * 1e-3, stage)
-        t = np.array(loop.state.tensions)
+        t = np.array(loop.state.step.tensions)
         assert np.all(t >= scene.limits.t_min) and np.all(t <= scene.limits.t_max)
         assert np.allclose(physics.applied, t)
-    assert loop.state.in_contact
+    assert loop.state.step.in_contact
 
 
 @pytest.mark.parametrize(

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from tchi_web.devices.recording import CSV_COLUMNS
 from tchi_web.haptics.mesh import MeshError, load_mesh
 from tchi_web.haptics.scene import SCENES, HapticPipeline, SceneError, load_scene
-from tchi_web.haptics.trajectory import SIMULATE_COLUMNS
 
 WALL = (SCENES / "wall.toml").read_text()
 
@@ -179,7 +179,7 @@ def test_simulate_writes_every_row(cli, tmp_path):
     assert run.rc == 0, run.err
     with out.open() as f:
         table = list(csv.DictReader(f))
-    assert tuple(table[0]) == SIMULATE_COLUMNS and len(table) == len(t)
+    assert tuple(table[0]) == CSV_COLUMNS and len(table) == len(t)
     last = table[-1]
     depth = float(last["y"]) - 0.40
     assert last["in_contact"] == "1" and last["object"] == "wall"

@@ -25,7 +25,6 @@ import numpy as np
 import viser
 
 from tchi_web.core import ForceCheck, ForceSet, Geometry, TensionLimits
-from tchi_web.haptics.render import Corner, PlaneWall
 from tchi_web.haptics.scene import Scene
 
 __all__ = ["FORCE_SCALE_M_PER_N", "Display", "SceneView"]
@@ -41,6 +40,8 @@ GREY = (150, 150, 150)
 MAGENTA = (220, 0, 220)
 SKIN = (200, 140, 112)
 BONE = (238, 232, 214)
+ROLE_COLOURS = {"skin": SKIN, "inner": BONE, "surface": (170, 190, 210), "wall": (160, 170, 200)}
+"""Colours of the objects' drawables by role (`tchi_web.haptics.objects.Drawable`)."""
 
 
 @dataclass(frozen=True)
@@ -83,7 +84,7 @@ class SceneView:
         self.server = server
         self.scene_api = server.scene
         self.scene = scene
-        self.skin = None
+        self.skin: viser.MeshHandle | None = None
         self.extras: dict[str, viser.MeshHandle] = {}
         api = self.scene_api
         # The base is up: a TCHI above a patient lying prone, the back facing the base.
@@ -181,35 +182,25 @@ class SceneView:
             label.position = tuple(point)
 
     def _draw_objects(self) -> None:
+        """Every object's drawables (`SceneObject.drawables`), styled by their role."""
         api = self.scene_api
         for obj in self.scene.objects:
-            if obj.mesh is not None:
-                colour = SKIN if obj.kind == "back" else (170, 190, 210)
+            for d in obj.drawables(self.scene.geometry):
                 handle = api.add_mesh_simple(
-                    f"/scene/{obj.name}",
-                    obj.mesh.vertices,
-                    obj.mesh.faces,
-                    color=colour,
+                    f"/scene/{d.name}",
+                    d.vertices,
+                    d.faces,
+                    color=ROLE_COLOURS[d.role],
+                    opacity=0.5 if d.role == "wall" else None,
+                    side="double" if d.role == "wall" else "front",
                     cast_shadow=False,
                     receive_shadow=False,
+                    visible=d.role != "inner",
                 )
-                if obj.kind == "back":
+                if d.role == "skin":
                     self.skin = handle
-                for extra, mesh in obj.extra.items():  # the spine: seen through the skin only
-                    self.extras[extra] = api.add_mesh_simple(
-                        f"/scene/{extra}",
-                        mesh.vertices,
-                        mesh.faces,
-                        color=BONE,
-                        cast_shadow=False,
-                        receive_shadow=False,
-                        visible=False,
-                    )
-            elif isinstance(obj.renderer, PlaneWall):
-                self._draw_wall(f"/scene/{obj.name}", obj.renderer)
-            elif isinstance(obj.renderer, Corner):
-                for i, wall in enumerate(obj.renderer.walls):
-                    self._draw_wall(f"/scene/{obj.name}/wall{i}", wall)
+                elif d.role == "inner":  # the spine: seen through the skin only
+                    self.extras[d.name] = handle
         if self.scene.regions:
             api.add_frame("/scene/regions", show_axes=False, visible=self.scene.show_regions)
             for k, region in enumerate(self.scene.regions):
@@ -221,25 +212,16 @@ class SceneView:
                     position=region.centre,
                 )
 
-    def _draw_wall(self, name: str, wall: PlaneWall, size: float = 0.5) -> None:
-        n = np.asarray(wall.normal)
-        a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-        a /= np.linalg.norm(a)
-        b = np.cross(n, a)
-        c = np.asarray(wall.point, dtype=float)
-        if abs(n[1]) > 0.9:  # centre a y-wall over the base triangle
-            c = np.array([-0.3, c[1], -0.3])
-        corners = np.array(
-            [c + size * (sa * a + sb * b) for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
-        )
-        self.scene_api.add_mesh_simple(
-            name,
-            corners,
-            np.array([[0, 1, 2], [0, 2, 3]]),
-            color=(160, 170, 200),
-            opacity=0.5,
-            side="double",
-        )
+    def show_force_set(self, shown: bool) -> None:
+        """Show or hide the available force set."""
+        self.force_set_edges.visible = self.force_set_ball.visible = shown
+
+    def see_through(self, on: bool) -> None:
+        """Make the skin translucent and show what lies under it (the spine), or not."""
+        if self.skin is not None:
+            self.skin.opacity = 0.35 if on else None
+        for mesh in self.extras.values():
+            mesh.visible = on
 
     # ----------------------------------------------------------------- dynamic
     def _cable_points(self, p: np.ndarray) -> np.ndarray:

@@ -1,5 +1,6 @@
 """Layer 1: the pure numeric model of the TCHI (numpy only, no I/O)."""
 
+from tchi_web.core.errors import ParameterError, TchiError
 from tchi_web.core.hardware import HardwareSpec
 from tchi_web.core.mapping import FORCE_LIMIT_N, STRATEGIES, MappedForce, Strategy, map_force
 from tchi_web.core.model import (
@@ -30,8 +31,10 @@ __all__ = [
     "Geometry",
     "HardwareSpec",
     "MappedForce",
+    "ParameterError",
     "SingularPoseError",
     "Strategy",
+    "TchiError",
     "TensionLimits",
     "UnreachableError",
     "WorkspaceMap",

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tchi_web.core.errors import ParameterError
 from tchi_web.core.model import Geometry, TensionLimits, statics_jacobian
 
 __all__ = ["HardwareSpec"]
@@ -57,17 +58,17 @@ class HardwareSpec:
         ):
             value = getattr(self, name)
             if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+                raise ParameterError(f"{name} must be a finite number > 0, got {value!r}")
         for name in ("encoder_lines", "quadrature"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"{name} must be a whole number > 0, got {value!r}")
+                raise ParameterError(f"{name} must be a whole number > 0, got {value!r}")
         home = tuple(float(v) for v in self.home_lengths_m)
         if len(home) != 3 or not all(math.isfinite(v) and v > 0 for v in home):
-            raise ValueError(f"home_lengths_m must be 3 finite lengths > 0 m, got {home!r}")
+            raise ParameterError(f"home_lengths_m must be 3 finite lengths > 0 m, got {home!r}")
         object.__setattr__(self, "home_lengths_m", home)
         if not math.isfinite(self.t_min) or not 0 <= self.t_min < self.t_max:
-            raise ValueError(
+            raise ParameterError(
                 f"t_min must be >= 0 N and below the motors' t_max = {self.t_max:.3f} N, "
                 f"got {self.t_min!r}"
             )

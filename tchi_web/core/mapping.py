@@ -30,6 +30,7 @@ from typing import Literal, get_args
 
 import numpy as np
 
+from tchi_web.core.errors import ParameterError
 from tchi_web.core.model import (
     Geometry,
     TensionLimits,
@@ -195,7 +196,7 @@ def map_force(
         ValueError: a non-finite or malformed input, or an unknown strategy.
     """
     if strategy not in STRATEGIES:
-        raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)}, got {strategy!r}")
+        raise ParameterError(f"strategy must be one of {', '.join(STRATEGIES)}, got {strategy!r}")
     x, y, z = position3(position)
     d = vec3("desired force", desired)
     frame = pose_frame(geometry, x, y, z)

@@ -19,12 +19,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tchi_web.core.errors import ParameterError, TchiError
+
 __all__ = [
     "SINGULAR_TOLERANCE_M",
     "ForceCheck",
     "ForceSet",
     "Geometry",
+    "ParameterError",
     "SingularPoseError",
+    "TchiError",
     "TensionLimits",
     "UnreachableError",
     "available_force_set",
@@ -47,18 +51,18 @@ _FK_ROUNDING = 1e-12
 """Relative slack on y² in forward kinematics, so rounding noise at y = 0 is not an error."""
 
 
-class UnreachableError(ValueError):
+class UnreachableError(TchiError):
     """Cable lengths whose three spheres do not meet (or are negative / non-finite)."""
 
 
-class SingularPoseError(ValueError):
+class SingularPoseError(TchiError):
     """The fingertip is on the base plane y = 0 (or on a base point): A is not invertible."""
 
 
 def _positive_finite(name: str, value: float) -> float:
     value = float(value)
     if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        raise ParameterError(f"{name} must be a finite number > 0, got {value!r}")
     return value
 
 
@@ -97,9 +101,9 @@ class TensionLimits:
     def __post_init__(self) -> None:
         t_min, t_max = float(self.t_min), float(self.t_max)
         if not math.isfinite(t_min) or t_min < 0.0:
-            raise ValueError(f"t_min must be a finite number >= 0 N, got {self.t_min!r}")
+            raise ParameterError(f"t_min must be a finite number >= 0 N, got {self.t_min!r}")
         if not math.isfinite(t_max) or t_max <= t_min:
-            raise ValueError(
+            raise ParameterError(
                 f"t_max must be a finite number > t_min = {t_min} N, got {self.t_max!r}"
             )
         object.__setattr__(self, "t_min", t_min)
@@ -111,15 +115,15 @@ def vec3(name: str, value: Sequence[float] | np.ndarray) -> tuple[float, float, 
     try:
         items = value.tolist() if isinstance(value, np.ndarray) else list(value)
     except TypeError:
-        raise ValueError(f"{name} must be 3 numbers, got {value!r}") from None
+        raise ParameterError(f"{name} must be 3 numbers, got {value!r}") from None
     if len(items) != 3:
-        raise ValueError(f"{name} must be 3 numbers, got {len(items)}")
+        raise ParameterError(f"{name} must be 3 numbers, got {len(items)}")
     try:
         a, b, c = float(items[0]), float(items[1]), float(items[2])
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be 3 numbers, got {items!r}") from None
+        raise ParameterError(f"{name} must be 3 numbers, got {items!r}") from None
     if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
-        raise ValueError(f"{name} must be finite, got ({a}, {b}, {c})")
+        raise ParameterError(f"{name} must be finite, got ({a}, {b}, {c})")
     return a, b, c
 
 
@@ -127,7 +131,7 @@ def position3(position: Sequence[float] | np.ndarray) -> tuple[float, float, flo
     """Validate a fingertip position (m): finite and within ±`POSITION_LIMIT_M`."""
     x, y, z = vec3("position", position)
     if max(abs(x), abs(y), abs(z)) > POSITION_LIMIT_M:
-        raise ValueError(f"position ({x}, {y}, {z}) m is beyond ±{POSITION_LIMIT_M:g} m")
+        raise ParameterError(f"position ({x}, {y}, {z}) m is beyond ±{POSITION_LIMIT_M:g} m")
     return x, y, z
 
 
@@ -178,7 +182,11 @@ def tensions_closed_form(
     fy: float,
     fz: float,
 ) -> tuple[float, float, float]:
-    """Eq. (13): T = A^-1 F written out with eq. (12), as floats (N)."""
+    """Eq. (13): T = A^-1 F written out with eq. (12), N.
+
+    The one implementation of eq. (13): on floats for the servo loop, or on numpy arrays of
+    matching shape (every argument broadcast) for workspace maps.
+    """
     lx, lz = geometry.lx, geometry.lz
     t1 = L1 * (-fx + x * fy / y) / lx
     t2 = L2 * (fx / lx - (lz * x + lx * z + lx * lz) * fy / (lx * lz * y) + fz / lz)
@@ -189,9 +197,9 @@ def tensions_closed_form(
 def _as_points(position: np.ndarray | Sequence[float]) -> np.ndarray:
     p = np.asarray(position, dtype=float)
     if p.shape[-1:] != (3,):
-        raise ValueError(f"position must have shape (..., 3), got {p.shape}")
+        raise ParameterError(f"position must have shape (..., 3), got {p.shape}")
     if not np.all(np.isfinite(p)):
-        raise ValueError("position must be finite")
+        raise ParameterError("position must be finite")
     return p
 
 
@@ -496,6 +504,23 @@ class ForceSet:
         return float(m[0]) if f.ndim == 1 else m
 
 
+def inscribed_radius(
+    abs_det: float | np.ndarray, cross_norms: np.ndarray, limits: TensionLimits
+) -> float | np.ndarray:
+    """Radius (N) of the largest ball of forces inside the available force set.
+
+    The set A·[t_min, t_max]^3 is a parallelepiped; its facet pair where cable i is at a bound
+    lies |det A| / |u_j x u_k| newtons apart per newton of t_i, so the inscribed ball has radius
+    (t_max - t_min)/2 · |det A| / max_i |u_j x u_k|.
+
+    Args:
+        abs_det: |det A| (eq. 10), scalar or (N,).
+        cross_norms: |u_j x u_k| for the three facet pairs, (3,) or (N, 3).
+    """
+    span = limits.t_max - limits.t_min
+    return 0.5 * span * abs_det / np.max(cross_norms, axis=-1)
+
+
 _BOX_CORNERS = np.array([[(k >> i) & 1 for i in range(3)] for k in range(8)], dtype=float)
 
 
@@ -520,13 +545,13 @@ def available_force_set(
     u = A.T  # rows are u1, u2, u3
     cross = np.array([np.cross(u[1], u[2]), np.cross(u[2], u[0]), np.cross(u[0], u[1])])
     cross_norm = np.linalg.norm(cross, axis=1)
-    scale = abs(np.linalg.det(A)) / cross_norm
+    abs_det = abs(float(np.linalg.det(A)))
     return ForceSet(
         jacobian=A,
         limits=limits,
         vertices=vertices,
         bias=vertices[0].copy(),
         facet_normals=cross / cross_norm[:, None],
-        facet_scale=scale,
-        inscribed_radius=float(0.5 * span * scale.min()),
+        facet_scale=abs_det / cross_norm,
+        inscribed_radius=float(inscribed_radius(abs_det, cross_norm, limits)),
     )

@@ -12,7 +12,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tchi_web.core.model import SINGULAR_TOLERANCE_M, Geometry, TensionLimits, statics_jacobian
+from tchi_web.core.errors import ParameterError
+from tchi_web.core.model import (
+    SINGULAR_TOLERANCE_M,
+    Geometry,
+    TensionLimits,
+    inscribed_radius,
+    statics_jacobian,
+    tensions_closed_form,
+)
 
 __all__ = ["WorkspaceMap", "evaluate_workspace", "feasible_forces", "grid_points"]
 
@@ -71,11 +79,11 @@ def evaluate_workspace(
     """
     p = np.asarray(points, dtype=float).reshape(-1, 3)
     if not np.all(np.isfinite(p)):
-        raise ValueError("points must be finite")
+        raise ParameterError("points must be finite")
     d = np.asarray(direction, dtype=float)
     norm = np.linalg.norm(d)
     if d.shape != (3,) or not np.isfinite(norm) or norm == 0.0:
-        raise ValueError(f"direction must be a finite non-zero 3-vector, got {direction!r}")
+        raise ParameterError(f"direction must be a finite non-zero 3-vector, got {direction!r}")
     d = d / norm
     lx, lz = geometry.lx, geometry.lz
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
@@ -84,12 +92,9 @@ def evaluate_workspace(
     ok = (np.abs(y) >= SINGULAR_TOLERANCE_M) & np.all(L > SINGULAR_TOLERANCE_M, axis=1)
     ys = np.where(ok, y, 1.0)
     Ls = np.where(ok[:, None], L, 1.0)
-    w = np.empty((len(p), 3))  # eq. (13) for the unit direction
-    w[:, 0] = Ls[:, 0] * (-d[0] + x * d[1] / ys) / lx
-    w[:, 1] = Ls[:, 1] * (
-        d[0] / lx - (lz * x + lx * z + lx * lz) * d[1] / (lx * lz * ys) + d[2] / lz
+    w = np.column_stack(  # eq. (13) for the unit direction, on whole arrays
+        tensions_closed_form(geometry, x, ys, z, Ls[:, 0], Ls[:, 1], Ls[:, 2], d[0], d[1], d[2])
     )
-    w[:, 2] = Ls[:, 2] * (z * d[1] / ys - d[2]) / lz
     with np.errstate(divide="ignore", invalid="ignore"):
         positive = np.all(w > 0.0, axis=1) | ((limits.t_min == 0.0) & np.all(w >= 0.0, axis=1))
         upper = np.min(np.where(w > 0.0, limits.t_max / w, np.inf), axis=1)
@@ -103,9 +108,9 @@ def evaluate_workspace(
     g13 = np.einsum("ni,ni->n", u[:, 0], u[:, 2])
     g23 = np.einsum("ni,ni->n", u[:, 1], u[:, 2])
     det = np.where(ok, -lx * lz * ys / np.prod(Ls, axis=1), 0.0)  # eq. (10)
-    # |u_j x u_k| = sqrt(1 - g_jk^2): the inscribed ball of the available force set.
+    # |u_j x u_k| = sqrt(1 - g_jk^2): the facets of the available force set.
     sines = np.sqrt(np.maximum(1.0 - np.stack([g23, g13, g12], axis=1) ** 2, 1e-300))
-    radius = 0.5 * (limits.t_max - limits.t_min) * np.abs(det) / sines.max(axis=1)
+    radius = inscribed_radius(np.abs(det), sines, limits)
     condition = np.where(ok, _condition(g12, g13, g23, np.abs(det)), np.inf)
     return WorkspaceMap(
         points=p,
@@ -150,7 +155,7 @@ def feasible_forces(
     p = np.asarray(points, dtype=float).reshape(-1, 3)
     f = np.asarray(forces, dtype=float).reshape(-1, 3)
     if p.shape != f.shape:
-        raise ValueError(f"points {p.shape} and forces {f.shape} must have the same shape")
+        raise ParameterError(f"points {p.shape} and forces {f.shape} must have the same shape")
     ok = np.abs(p[:, 1]) >= SINGULAR_TOLERANCE_M
     safe = np.where(ok[:, None], p, (0.0, 1.0, 0.0))
     t = np.linalg.solve(statics_jacobian(geometry, safe), f[..., None])[..., 0]

@@ -10,8 +10,8 @@ fingertip (a mass held by a spring-damper towards a target: a dragged point, a t
 script) pulled by three cables through motors with gear, pulley and friction, read by quantised
 encoders.
 
-URIs: ``sim`` (options ``?script=hold|push|palpate&speed=M_PER_S``), ``udp://HOST:PORT``,
-``serial://PATH[?baud=N]``, ``replay://FILE``.
+The simulated device's URI is ``sim`` (options ``?script=hold|push|palpate&speed=M_PER_S``); the
+scheme registry (`tchi_web.devices.registry`) holds the others.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
@@ -34,24 +33,29 @@ from tchi_web.core import (
 )
 from tchi_web.core.model import pose_frame
 from tchi_web.devices.protocol import Fault, LinkStats, Status
+from tchi_web.devices.registry import DeviceError, DeviceURI, register_device
+from tchi_web.haptics.scene import Scene
+from tchi_web.haptics.trajectory import palpation_trajectory
 
 __all__ = [
-    "DeviceError",
+    "SCRIPTS",
     "DeviceSample",
     "DeviceSpecs",
     "DeviceStatus",
     "FingerPhysics",
     "HapticDevice",
     "SimulatedDevice",
-    "parse_device_uri",
+    "scene_target",
     "scripted_target",
 ]
 
 Vec = tuple[float, float, float]
-
-
-class DeviceError(ValueError):
-    """A device URI or option that cannot be used."""
+SCRIPTS = ("hold", "push", "palpate")
+"""What the simulated user does: hold still, the paper's Figure 7 push, palpate the back."""
+WORKSPACE_MARGIN_M = 0.1
+"""The workspace box of `tchi_specs` reaches this far past the base triangle in x and z, m."""
+WORKSPACE_Y_M = (0.05, 0.55)
+"""Its depth in front of the base, m: from just off the base plane to beyond the back."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -88,10 +92,15 @@ def tchi_specs(
     rate_hz: float = 1000.0,
     damping: float = 0.5,
 ) -> DeviceSpecs:
-    """The specs of a TCHI of this geometry and hardware."""
-    lo = (-geometry.lx - 0.1, 0.05, -geometry.lz - 0.1)
-    hi = (0.1, 0.6, 0.1)
-    centre = ((lo[0] + hi[0]) / 2, 0.3, (lo[2] + hi[2]) / 2)
+    """The specs of a TCHI of this geometry and hardware.
+
+    The workspace box reaches `WORKSPACE_MARGIN_M` past the base triangle in x and z and spans
+    `WORKSPACE_Y_M` in front of it; the force figures are taken at its centre.
+    """
+    m = WORKSPACE_MARGIN_M
+    lo = (-geometry.lx - m, WORKSPACE_Y_M[0], -geometry.lz - m)
+    hi = (m, WORKSPACE_Y_M[1], m)
+    centre = ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (lo[2] + hi[2]) / 2)
     fs = available_force_set(geometry, centre, limits)
     w = np.linalg.solve(fs.jacobian, [0.0, -1.0, 0.0])  # tensions per newton along -y
     max_force = float(limits.t_max / w.max()) if np.all(w > 0) else 0.0
@@ -179,6 +188,13 @@ class HapticDevice(ABC):
     def set_target(self, position: Sequence[float] | None) -> None:  # noqa: B027
         """Where a simulated user's finger wants to be, m, or None to give it back to its
         script (no-op for real devices)."""
+
+    def set_geometry(self, geometry: Geometry) -> None:
+        """The base lengths the model uses (a simulated device's mechanism follows)."""
+        self.geometry = geometry
+
+    def place_finger(self, position: Sequence[float]) -> None:  # noqa: B027
+        """Put a simulated finger at ``position`` (m), at rest (no-op for real devices)."""
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -365,31 +381,47 @@ class SimulatedDevice(HapticDevice):
     def set_target(self, position: Sequence[float] | None) -> None:
         self.physics.hold_target(position)
 
+    def set_geometry(self, geometry: Geometry) -> None:
+        self.geometry = self.physics.geometry = geometry
 
-def parse_device_uri(uri: str) -> tuple[str, str, dict[str, str]]:
-    """Split a device URI into (kind, address, options); raises `DeviceError`."""
-    if uri == "sim" or uri.startswith("sim?"):
-        query = uri[4:] if "?" in uri else ""
-        options = {k: v[-1] for k, v in parse_qs(query, strict_parsing=bool(query)).items()}
-        return "sim", "", options
-    parsed = urlparse(uri)
-    options = {k: v[-1] for k, v in parse_qs(parsed.query).items()}
-    if parsed.scheme == "udp":
-        if not parsed.hostname or not parsed.port:
-            raise DeviceError(f"device URI {uri!r}: udp needs HOST:PORT, e.g. udp://127.0.0.1:9000")
-        return "udp", f"{parsed.hostname}:{parsed.port}", options
-    if parsed.scheme == "serial":
-        path = parsed.netloc + parsed.path
-        if not path:
-            raise DeviceError(
-                f"device URI {uri!r}: serial needs a path, e.g. serial:///dev/ttyACM0"
-            )
-        return "serial", path, options
-    if parsed.scheme == "replay":
-        path = parsed.netloc + parsed.path
-        if not path:
-            raise DeviceError(f"device URI {uri!r}: replay needs a file, e.g. replay://run.tchi")
-        return "replay", path, options
-    raise DeviceError(
-        f"device URI {uri!r}: use sim, udp://HOST:PORT, serial://PATH[?baud=N] or replay://FILE"
-    )
+    def place_finger(self, position: Sequence[float]) -> None:
+        self.physics.x = np.array([float(c) for c in position[:3]])
+        self.physics.v[:] = 0.0
+
+
+def scene_target(
+    script: str, scene: Scene, *, speed: float = 0.05, rate_hz: float = 1000.0
+) -> Callable[[float], Vec]:
+    """The simulated user's target motion for a script in a scene: t (s) -> position (m).
+
+    ``palpate`` is the scripted palpation session on the scene's back
+    (`palpation_trajectory`), repeated for as long as the device runs; the other scripts are
+    those of `scripted_target`, from the scene's start.
+    """
+    if script != "palpate":
+        return scripted_target(script, scene.start, speed=speed)
+    if scene.anatomy is None:
+        raise DeviceError("the palpate script needs a scene with the back")
+    trajectory = palpation_trajectory(scene.anatomy, rate_hz=rate_hz)
+    return scripted_target("trajectory", scene.start, trajectory=trajectory, repeat=True)
+
+
+def _check_simulated(uri: DeviceURI) -> None:
+    script = uri.options.get("script", "hold")
+    if script not in SCRIPTS:
+        raise uri.fail(f"unknown script {script!r}: use {', '.join(SCRIPTS)}")
+    uri.number("speed", 0.05, "m/s")
+
+
+@register_device(
+    "sim",
+    example="sim[?script=hold|push|palpate&speed=M_PER_S]",
+    options=("script", "speed"),
+    needs_address=False,
+    check=_check_simulated,
+)
+def _open_simulated(uri: DeviceURI, scene: Scene, rate_hz: float) -> HapticDevice:
+    g, hw, lim = scene.geometry, scene.hardware, scene.limits
+    script = uri.options.get("script", "hold")
+    target = scene_target(script, scene, speed=uri.number("speed", 0.05, "m/s"), rate_hz=rate_hz)
+    return SimulatedDevice(g, hw, lim, FingerPhysics(g, hw, lim, scene.start, target), rate_hz)

@@ -22,10 +22,10 @@ import threading
 import time
 import tty
 from collections.abc import Sequence
+from typing import Any
 
 from tchi_web.core import Geometry, HardwareSpec, TensionLimits
 from tchi_web.devices.device import (
-    DeviceError,
     DeviceSample,
     DeviceStatus,
     FingerPhysics,
@@ -46,14 +46,35 @@ from tchi_web.devices.protocol import (
     decode,
     encode,
 )
+from tchi_web.devices.realtime import EMULATOR_PRIORITY, realtime_priority
+from tchi_web.devices.registry import DeviceError, DeviceURI, Transport, register_transport
 
-__all__ = ["DeviceEmulator", "LinkDevice", "SerialTransport", "UdpTransport", "open_pty"]
+__all__ = [
+    "SERIAL_BAUD",
+    "DeviceEmulator",
+    "LinkDevice",
+    "SerialTransport",
+    "UdpTransport",
+    "open_pty",
+]
+
+SERIAL_BAUD = 921600
+"""Default serial line rate, baud: a 40-byte frame each way every 1 ms needs about 800 kbaud."""
+LOST_AFTER_S = 0.040
+"""No valid sample for this long (s) is a lost link (the loop commands t_min after 3 ms)."""
+LATE_AFTER_US = 5000
+"""A sample arriving this much later (µs) than the fastest one's clock offset counts as late."""
 
 
 def _now_us() -> int:
     return time.monotonic_ns() // 1000
 
 
+def _check_udp(uri: DeviceURI) -> None:
+    uri.host_port()
+
+
+@register_transport("udp", example="udp://HOST:PORT", check=_check_udp)
 class UdpTransport:
     """One frame per datagram to a fixed peer (host side) or to whoever spoke last (device)."""
 
@@ -64,30 +85,35 @@ class UdpTransport:
         self.sock.setblocking(False)
         self.peer = peer
         self.stats = LinkStats()
+        self.error = ""
 
     @classmethod
-    def connect(cls, host: str, port: int) -> UdpTransport:
+    def connect(cls, uri: DeviceURI) -> UdpTransport:
+        host, port = uri.host_port()
+        try:
+            peer = (socket.gethostbyname(host), port)
+        except OSError as exc:
+            raise uri.fail(f"cannot resolve {host} ({exc})") from None
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.bind(("127.0.0.1" if host in ("127.0.0.1", "localhost") else "0.0.0.0", 0))
-        return cls(sock, (socket.gethostbyname(host), port))
+        sock.bind(("127.0.0.1" if peer[0].startswith("127.") else "0.0.0.0", 0))
+        return cls(sock, peer)
 
     @classmethod
-    def listen(cls, host: str, port: int) -> UdpTransport:
+    def listen(cls, uri: DeviceURI) -> tuple[UdpTransport, str]:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.bind((host, port))
-        return cls(sock)
+        try:
+            sock.bind(uri.host_port())
+        except OSError as exc:
+            sock.close()
+            raise uri.fail(f"cannot listen ({exc})") from None
+        host, port = sock.getsockname()
+        return cls(sock), f"udp://{host}:{port}"
 
-    @property
-    def address(self) -> str:
-        host, port = self.sock.getsockname()
-        return f"udp://{host}:{port}"
-
-    def send(self, data: bytes, to: tuple[str, int] | None = None) -> None:
-        target = to or self.peer
-        if target is None:
+    def send(self, data: bytes) -> None:
+        if self.peer is None:
             return
         with contextlib.suppress(OSError):  # peer gone or buffer full: the watchdog handles it
-            self.sock.sendto(data, target)
+            self.sock.sendto(data, self.peer)
 
     def receive(self) -> list[Frame]:
         frames = []
@@ -111,46 +137,83 @@ class UdpTransport:
         self.sock.close()
 
 
+def _check_serial(uri: DeviceURI) -> None:
+    uri.whole("baud", SERIAL_BAUD)
+
+
+@register_transport(
+    "serial", example="serial://PATH[?baud=N]", options=("baud",), check=_check_serial
+)
 class SerialTransport:
-    """Frames on a byte stream: a USB serial port (pyserial) or a pseudo-terminal fd."""
+    """Frames on a byte stream: a USB serial port (pyserial) or a pseudo-terminal fd.
+
+    A full output buffer drops the frame (the watchdog covers it); any other I/O error ends the
+    transport: `error` says what failed and `LinkDevice` reports the link lost.
+    """
 
     name = "serial"
 
-    def __init__(self, *, port=None, fd: int | None = None):
+    def __init__(self, *, port: Any = None, fd: int | None = None):
         self.port, self.fd = port, fd
         self.decoder = StreamDecoder()
         self.stats = LinkStats()
+        self.error = ""
 
     @classmethod
-    def open(cls, path: str, baud: int = 921600) -> SerialTransport:
+    def connect(cls, uri: DeviceURI) -> SerialTransport:
         import serial  # pyserial, only needed for serial devices
 
         try:
-            port = serial.Serial(path, baud, timeout=0, write_timeout=0)
+            port = serial.Serial(
+                uri.address, uri.whole("baud", SERIAL_BAUD), timeout=0, write_timeout=0
+            )
         except (serial.SerialException, OSError) as exc:
-            raise DeviceError(f"serial://{path}: cannot open ({exc})") from None
+            raise uri.fail(f"cannot open {uri.address} ({exc})") from None
         return cls(port=port)
 
-    def send(self, data: bytes, to=None) -> None:
-        try:
-            if self.port is not None:
+    @classmethod
+    def listen(cls, uri: DeviceURI) -> tuple[SerialTransport, str]:
+        if uri.address != "pty":
+            raise uri.fail("the emulator listens on serial://pty (a pseudo-terminal) only")
+        master, path = open_pty()
+        return cls(fd=master), f"serial://{path}"
+
+    def _failed(self, exc: OSError) -> None:
+        if not self.error:
+            self.error = f"serial I/O failed ({exc})"
+
+    def send(self, data: bytes) -> None:
+        if self.error:
+            return
+        if self.port is not None:
+            import serial
+
+            try:
                 self.port.write(data)
-            else:
-                os.write(self.fd, data)
-        except (OSError, BlockingIOError):
+            except serial.SerialTimeoutException:  # a full output buffer: drop this frame
+                pass
+            except (serial.SerialException, OSError) as exc:
+                self._failed(exc)
+            return
+        try:
+            os.write(self.fd, data)  # type: ignore[arg-type]
+        except BlockingIOError:  # a full pty buffer: drop this frame
             pass
-        except Exception:  # pyserial's SerialTimeoutException on a full buffer
-            pass
+        except OSError as exc:
+            self._failed(exc)
 
     def receive(self) -> list[Frame]:
+        if self.error:
+            return []
         try:
             if self.port is not None:
                 data = self.port.read(self.port.in_waiting or 1)
             else:
-                data = os.read(self.fd, 65536)
+                data = os.read(self.fd, 65536)  # type: ignore[arg-type]
         except (BlockingIOError, InterruptedError):
             data = b""
-        except OSError:
+        except OSError as exc:  # pyserial's SerialException is an OSError too
+            self._failed(exc)
             data = b""
         frames = self.decoder.feed(data) if data else []
         self.stats.corrupt = self.decoder.corrupt
@@ -177,21 +240,21 @@ class LinkDevice(HapticDevice):
     """The live driver: a TCHI behind protocol v1 on a transport.
 
     Args:
-        transport: `UdpTransport` or `SerialTransport`.
+        transport: any registered `Transport` (`UdpTransport`, `SerialTransport`, ...).
         uri: for messages.
         lost_after_s: no valid sample for this long means the link is lost.
     """
 
     def __init__(
         self,
-        transport,
+        transport: Transport,
         uri: str,
         geometry: Geometry,
         hardware: HardwareSpec,
         limits: TensionLimits,
         *,
         rate_hz: float = 1000.0,
-        lost_after_s: float = 0.040,
+        lost_after_s: float = LOST_AFTER_S,
     ):
         self.transport, self.uri = transport, uri
         self.geometry, self.hardware, self.limits = geometry, hardware, limits
@@ -242,7 +305,7 @@ class LinkDevice(HapticDevice):
             offset = arrival_us - frame.timestamp_us
             if self._offset_us is None or offset < self._offset_us:
                 self._offset_us = offset
-            if offset - self._offset_us > 5000:  # more than 5 ms later than the fastest frame
+            if offset - self._offset_us > LATE_AFTER_US:
                 self.transport.stats.late += 1
             c, h, step = sample.counts, self.hardware.home_lengths_m, self._metres_per_count
             self._latest = DeviceSample(
@@ -257,7 +320,10 @@ class LinkDevice(HapticDevice):
             )
             self._last_arrival = now
             self._status.faults = sample.faults
-        if self._latest is not None and now - self._last_arrival > self.lost_after_s:
+        if self.transport.error:
+            self._status.link_ok = False
+            self._status.message = f"{self.uri}: {self.transport.error}"
+        elif self._latest is not None and now - self._last_arrival > self.lost_after_s:
             self._status.link_ok = False
             self._status.message = (
                 f"{self.uri}: no valid sample for {1e3 * (now - self._last_arrival):.0f} ms"
@@ -265,7 +331,8 @@ class LinkDevice(HapticDevice):
         return self._latest
 
     def command(self, tensions: Sequence[float]) -> None:
-        self._send(MessageType.COMMAND, Command(tuple(float(t) for t in tensions)).pack())
+        values = (float(tensions[0]), float(tensions[1]), float(tensions[2]))
+        self._send(MessageType.COMMAND, Command(values).pack())
 
     def enable(self) -> None:
         """Clear the device's faults (after a watchdog trip) and accept commands again."""
@@ -288,7 +355,7 @@ class DeviceEmulator:
 
     def __init__(
         self,
-        transport,
+        transport: Transport,
         physics: FingerPhysics,
         limits: TensionLimits,
         *,
@@ -363,9 +430,7 @@ class DeviceEmulator:
 
     def serve(self) -> None:
         """Run until `stop_event` is set (by SIGTERM/SIGINT in the CLI)."""
-        from tchi_web.devices.servo import realtime_priority
-
-        realtime_priority(30)
+        realtime_priority(EMULATOR_PRIORITY)
         next_tick = time.monotonic()
         last = next_tick
         while not self.stop_event.is_set():

@@ -2,11 +2,13 @@
 
 A thread shares Python's GIL with everything else in its process; a web server encoding scene
 updates for many browsers then delays the haptic loop by milliseconds. `LoopProcess` runs the
-device and `ServoLoop` in a spawned child process: it publishes every tick into shared memory
-(a seqlock-protected array of doubles, plus the ring of tick start times) and takes commands
-(target, geometry, limits, strategy, pose) from a queue it polls every 20 ticks. It offers the
-parts of `ServoLoop` the app uses: ``state``, ``stats``, ``target``, ``period``,
-``recent_periods``, ``set_target``, ``release_hand``, ``start`` and ``stop``.
+device and `ServoLoop` in a spawned child process. The child publishes every tick into shared
+memory: one row of `STATE_DTYPE` (the recording's `COLUMNS` plus the loop's own figures) behind
+a `Seqlock`, and the tick start times in a `PeriodRing`. The parent sends typed commands
+(`SetTarget`, `SetLimits`, ...) through a queue the child polls every `COMMAND_POLL_TICKS`
+ticks. `LoopProcess` offers the parts of `ServoLoop` the app uses: ``state``, ``stats``,
+``target``, ``period``, ``recent_periods``, ``set_target``, ``release_hand``, ``send``,
+``start`` and ``stop``.
 """
 
 from __future__ import annotations
@@ -14,107 +16,244 @@ from __future__ import annotations
 import multiprocessing as mp
 import queue
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
+from dataclasses import dataclass
+from multiprocessing.sharedctypes import Synchronized
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from tchi_web.devices.device import DeviceError, parse_device_uri
-from tchi_web.devices.recording import LAYERS
-from tchi_web.devices.servo import LoopStats, ServoLoop, TickState, open_device
+from tchi_web.core import Geometry, HardwareSpec, Strategy, TensionLimits
+from tchi_web.devices.realtime import RING_TICKS, PeriodRing, priority_granted
+from tchi_web.devices.recording import COLUMNS, LAYERS, MODES, Mode, TickState, tick_values
+from tchi_web.devices.registry import DeviceError, open_device, parse_device_uri
+from tchi_web.devices.servo import LoopStats, ServoLoop
+from tchi_web.haptics.scene import HapticStep
 
-__all__ = ["LoopProcess"]
+__all__ = [
+    "STATE_DTYPE",
+    "LoopCommand",
+    "LoopProcess",
+    "PlaceFinger",
+    "ReleaseHand",
+    "Seqlock",
+    "SetGeometry",
+    "SetLimits",
+    "SetStrategy",
+    "SetTarget",
+    "Stop",
+]
 
-_RING = 1 << 16
-# Layout of the shared state (doubles).
-_T, _POS, _LEN, _PROXY, _FD, _FR, _TEN = 0, 1, 4, 7, 10, 13, 16
-_FEASIBLE, _CONTACT, _DEPTH, _GAIN, _SAFE, _FAULTS, _OBJECT, _LAYER = range(19, 27)
-_TICKS, _MISSED, _STALE, _LOST, _FIFO, _RUNNING = range(27, 33)
-_SIZE = 33
+COMMAND_POLL_TICKS = 20
+"""The child takes queued commands every this many ticks (20 ms at 1 kHz)."""
+READ_PATIENCE_S = 0.002
+"""A reader retries a row the writer is busy with for up to this long (s), then keeps the last
+consistent row it read."""
+
+STATE_DTYPE = np.dtype(
+    [(c.name, c.dtype) for c in COLUMNS]
+    + [
+        ("gain", "<f8"),
+        ("safe", "u1"),
+        ("ticks", "<u8"),
+        ("missed", "<u8"),
+        ("stale", "<u8"),
+        ("link_lost", "u1"),
+        ("fifo", "u1"),
+        ("running", "u1"),
+    ]
+)
+"""The shared row: a tick's `COLUMNS`, its ramp gain and safe flag, and the loop's counters."""
 
 
-def _child(scene_path, uri, mode, rate_hz, state, seq, starts, count, commands, replies):
-    from tchi_web.core import Geometry, TensionLimits
+class Seqlock:
+    """One row of a numpy structured type in shared memory, one writer, many readers.
+
+    The writer makes the sequence odd, writes, and makes it even again; a reader copies the row
+    and keeps the copy only if the sequence was even and unchanged around it. A reader never
+    returns a row the writer was in the middle of: while the writer is busy (or stopped half
+    way) it retries for ``READ_PATIENCE_S``, then returns the last consistent row it read
+    (None if it never read one).
+    """
+
+    def __init__(self, dtype: np.dtype, ctx: Any = None):
+        ctx = ctx or mp.get_context("spawn")
+        self.dtype = dtype
+        self.buffer = ctx.RawArray("B", dtype.itemsize)
+        self.sequence: Synchronized = ctx.RawValue("Q", 0)
+        self._last: np.void | None = None
+
+    def __getstate__(self) -> dict:
+        return {"dtype": self.dtype, "buffer": self.buffer, "sequence": self.sequence}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state, _last=None)
+
+    @property
+    def _row(self) -> np.ndarray:
+        return np.frombuffer(self.buffer, dtype=self.dtype)
+
+    def write(self, values: tuple) -> None:
+        """Publish one row (a tuple in the dtype's field order)."""
+        row = self._row
+        self.sequence.value += 1  # odd: writing
+        row[0] = values
+        self.sequence.value += 1  # even: done
+
+    def read(self) -> np.void | None:
+        """The newest consistent row (a copy), or None before the first write."""
+        deadline = time.monotonic() + READ_PATIENCE_S
+        row = self._row
+        while True:
+            before = self.sequence.value
+            if before % 2 == 0:
+                if before == 0:
+                    return None
+                copy = row[0].copy()
+                if self.sequence.value == before:
+                    self._last = copy
+                    return copy
+            if time.monotonic() > deadline:
+                return self._last
+            time.sleep(0)
+
+
+# ------------------------------------------------------------------------------- commands
+
+
+@dataclass(frozen=True)
+class LoopCommand(ABC):
+    """A command from the app to the servo loop in the child process."""
+
+    @abstractmethod
+    def apply(self, loop: ServoLoop) -> None:
+        """Carry the command out on the loop (in the child, between ticks)."""
+
+
+@dataclass(frozen=True)
+class Stop(LoopCommand):
+    """End the run (the loop's last command is t_min)."""
+
+    def apply(self, loop: ServoLoop) -> None:
+        loop.stop_event.set()
+
+
+@dataclass(frozen=True)
+class SetTarget(LoopCommand):
+    """Move the position target and a simulated user's hand, m."""
+
+    position: tuple[float, float, float]
+
+    def apply(self, loop: ServoLoop) -> None:
+        loop.set_target(self.position)
+
+
+@dataclass(frozen=True)
+class ReleaseHand(LoopCommand):
+    """Give a simulated user's hand back to its script."""
+
+    def apply(self, loop: ServoLoop) -> None:
+        loop.release_hand()
+
+
+@dataclass(frozen=True)
+class SetGeometry(LoopCommand):
+    """New base lengths."""
+
+    geometry: Geometry
+
+    def apply(self, loop: ServoLoop) -> None:
+        loop.set_geometry(self.geometry)
+
+
+@dataclass(frozen=True)
+class SetLimits(LoopCommand):
+    """New tension limits (N) and hardware."""
+
+    limits: TensionLimits
+    hardware: HardwareSpec
+
+    def apply(self, loop: ServoLoop) -> None:
+        loop.set_limits(self.limits, self.hardware)
+
+
+@dataclass(frozen=True)
+class SetStrategy(LoopCommand):
+    """How an infeasible force is mapped."""
+
+    strategy: Strategy
+
+    def apply(self, loop: ServoLoop) -> None:
+        loop.set_strategy(self.strategy)
+
+
+@dataclass(frozen=True)
+class PlaceFinger(LoopCommand):
+    """Put a simulated finger at a point, at rest, m."""
+
+    position: tuple[float, float, float]
+
+    def apply(self, loop: ServoLoop) -> None:
+        loop.place_finger(self.position)
+
+
+# ---------------------------------------------------------------------------------- child
+
+
+def _child(
+    scene_path: str,
+    uri: str,
+    mode: Mode,
+    rate_hz: float,
+    state: Seqlock,
+    periods: Any,
+    commands: Any,
+    replies: Any,
+) -> None:
     from tchi_web.haptics.scene import load_scene
 
     try:
         scene = load_scene(scene_path)
         device = open_device(uri, scene, rate_hz=rate_hz)
         device.open()  # fail here, before "ready", if the device does not answer
-        loop = ServoLoop(device, scene, mode=mode, rate_hz=rate_hz)
-    except Exception as exc:  # reported to the parent, which raises it
+        ring = PeriodRing(np.frombuffer(periods, dtype=np.float64))
+        loop = ServoLoop(device, scene, mode=mode, rate_hz=rate_hz, periods=ring)
+    except Exception as exc:  # any failure to start is reported to the parent, which raises
         replies.put(("error", f"{type(exc).__name__}: {exc}"))
         return
-    names = ["", *(o.name for o in scene.objects)]
+    objects = ["", *(o.name for o in scene.objects)]
 
-    def apply(command) -> None:
-        kind, *args = command
-        if kind == "stop":
-            loop.stop_event.set()
-        elif kind == "target":
-            loop.set_target(args[0])
-        elif kind == "release":
-            loop.release_hand()
-        elif kind == "geometry":
-            scene.geometry = device.geometry = Geometry(*args)
-            if hasattr(device, "physics"):
-                device.physics.geometry = scene.geometry
-        elif kind == "limits":
-            scene.hardware = args[2]
-            scene.limits = TensionLimits(args[0], args[1])
-            loop._safe = (scene.limits.t_min,) * 3
-        elif kind == "strategy":
-            scene.strategy = args[0]
-        elif kind == "pose" and hasattr(device, "physics"):
-            device.physics.x = np.array(args[0], dtype=float)
-            device.physics.v[:] = 0.0
+    def row(tick: TickState, running: bool) -> tuple:
+        st = loop.stats
+        return (
+            *tick_values(tick, objects),
+            tick.gain,
+            tick.safe,
+            st.ticks,
+            st.missed,
+            st.stale,
+            st.link_lost,
+            priority_granted(st.priority),
+            running,
+        )
 
     def publish(loop: ServoLoop) -> None:
-        s = loop.state
-        k = loop.stats.ticks
-        if k % 20 == 0:
+        if loop.stats.ticks % COMMAND_POLL_TICKS == 0:
             try:
                 while True:
-                    apply(commands.get_nowait())
+                    commands.get_nowait().apply(loop)
             except queue.Empty:
                 pass
-        n = loop._n_starts
-        starts[(n - 1) % _RING] = loop._starts[(n - 1) & 0xFFFF]
-        count.value = n
-        if s is None:
-            return
-        seq.value += 1  # odd: writing
-        row = [
-            s.t,
-            *s.position,
-            *s.lengths,
-            *s.proxy,
-            *s.desired,
-            *s.rendered,
-            *s.tensions,
-            float(s.feasible),
-            float(s.in_contact),
-            s.depth,
-            s.gain,
-            float(s.safe),
-            float(s.faults),
-            float(names.index(s.object) if s.object in names else 0),
-            float(LAYERS.index(s.layer) if s.layer in LAYERS else 0),
-            float(k),
-            float(loop.stats.missed),
-            float(loop.stats.stale),
-            float(loop.stats.link_lost),
-            float(loop.stats.priority != "normal"),
-            1.0,
-        ]
-        state[0:_SIZE] = row
-        seq.value += 1  # even: done
+        if loop.state is not None:
+            state.write(row(loop.state, True))
 
     loop.after_tick = publish
     replies.put(("ready", ""))
     stats = loop.run()
-    state[_RUNNING] = 0.0
-    state[_LOST] = float(stats.link_lost)
+    if loop.state is not None:
+        state.write(row(loop.state, False))
     replies.put(("done", stats.message))
 
 
@@ -125,6 +264,8 @@ class LoopProcess:
         scene_path: the scene file the child loads (the parent draws its own copy).
         device: device URI; the child opens the device.
         mode, rate_hz: as for `ServoLoop`.
+        start: the fingertip's start, m (the target until one is set).
+        objects: the scene's object names, in order (to name the touched object).
     """
 
     def __init__(
@@ -132,7 +273,7 @@ class LoopProcess:
         scene_path: str | Path,
         device: str,
         *,
-        mode: str = "force",
+        mode: Mode = "force",
         rate_hz: float = 1000.0,
         start: Sequence[float] = (0.0, 0.3, 0.0),
         objects: Sequence[str] = (),
@@ -140,12 +281,11 @@ class LoopProcess:
         parse_device_uri(device)  # a bad URI is an error now, not in the child
         ctx = mp.get_context("spawn")
         self.period = 1.0 / rate_hz
-        self.target = tuple(float(c) for c in start)
+        self.target = (float(start[0]), float(start[1]), float(start[2]))
         self._objects = ["", *objects]
-        self._state = ctx.Array("d", _SIZE, lock=False)
-        self._seq = ctx.Value("Q", 0, lock=False)
-        self._starts = ctx.Array("d", _RING, lock=False)
-        self._count = ctx.Value("Q", 0, lock=False)
+        self._state = Seqlock(STATE_DTYPE, ctx)
+        self._periods = ctx.RawArray("d", RING_TICKS + 1)
+        self._ring = PeriodRing(np.frombuffer(self._periods, dtype=np.float64))
         self._commands = ctx.Queue()
         self._replies = ctx.Queue()
         self._process = ctx.Process(
@@ -158,9 +298,7 @@ class LoopProcess:
                 mode,
                 rate_hz,
                 self._state,
-                self._seq,
-                self._starts,
-                self._count,
+                self._periods,
                 self._commands,
                 self._replies,
             ),
@@ -182,60 +320,60 @@ class LoopProcess:
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the loop (its last command is t_min) and wait for the child."""
         if self._process.is_alive():
-            self._commands.put(("stop",))
+            self._commands.put(Stop())
             self._process.join(timeout)
         if self._process.is_alive():
             self._process.kill()
 
-    def command(self, *command) -> None:
+    def send(self, command: LoopCommand) -> None:
+        """Queue a command for the loop (applied within `COMMAND_POLL_TICKS` ticks)."""
         self._commands.put(command)
 
     def set_target(self, position: Sequence[float]) -> None:
-        self.target = tuple(float(c) for c in position)
-        self.command("target", self.target)
+        self.target = (float(position[0]), float(position[1]), float(position[2]))
+        self.send(SetTarget(self.target))
 
     def release_hand(self) -> None:
-        self.command("release")
-
-    def _read(self) -> list[float]:
-        for _ in range(100):
-            before = self._seq.value
-            if before % 2 == 0:
-                row = self._state[0:_SIZE]
-                if self._seq.value == before:
-                    return row
-            time.sleep(0)
-        return self._state[0:_SIZE]
+        self.send(ReleaseHand())
 
     @property
     def state(self) -> TickState | None:
-        r = self._read()
-        if self._seq.value == 0:
+        r = self._state.read()
+        if r is None:
             return None
-        obj = int(r[_OBJECT])
+
+        def vec(a: str, b: str, c: str) -> tuple[float, float, float]:
+            return (float(r[a]), float(r[b]), float(r[c]))
+
+        code = int(r["object"])
+        step = HapticStep(
+            t=float(r["t"]),
+            position=vec("x", "y", "z"),
+            proxy=vec("proxy_x", "proxy_y", "proxy_z"),
+            desired=vec("fd_x", "fd_y", "fd_z"),
+            rendered=vec("fr_x", "fr_y", "fr_z"),
+            tensions=vec("t1", "t2", "t3"),
+            feasible=bool(r["feasible"]),
+            in_contact=bool(r["in_contact"]),
+            depth=float(r["depth"]),
+            object=self._objects[code] if code < len(self._objects) else "",
+            layer=LAYERS[int(r["layer"])],
+        )
         return TickState(
-            r[_T],
-            tuple(r[_POS : _POS + 3]),
-            tuple(r[_LEN : _LEN + 3]),
-            tuple(r[_PROXY : _PROXY + 3]),
-            tuple(r[_FD : _FD + 3]),
-            tuple(r[_FR : _FR + 3]),
-            tuple(r[_TEN : _TEN + 3]),
-            bool(r[_FEASIBLE]),
-            bool(r[_CONTACT]),
-            r[_DEPTH],
-            self._objects[obj] if obj < len(self._objects) else "",
-            LAYERS[int(r[_LAYER])],
-            r[_GAIN],
-            bool(r[_SAFE]),
-            int(r[_FAULTS]),
+            step=step,
+            lengths=vec("L1", "L2", "L3"),
+            mode=MODES[int(r["mode"])],
+            gain=float(r["gain"]),
+            safe=bool(r["safe"]),
+            faults=int(r["faults"]),
+            seq=int(r["seq"]),
         )
 
     @property
     def stats(self) -> LoopStats:
-        r = self._read()
+        r = self._state.read()
         dead = self._process.pid is not None and not self._process.is_alive()
-        lost = bool(r[_LOST]) or dead
+        lost = dead or (r is not None and bool(r["link_lost"]))
         if lost and not self._message:
             try:
                 while True:
@@ -245,19 +383,19 @@ class LoopProcess:
             except queue.Empty:
                 pass
             self._message = self._message or "the servo process ended"
-        faults = [f"device fault 0x{int(r[_FAULTS]):x}"] if r[_FAULTS] else []
+        if r is None:
+            return LoopStats(link_lost=lost, message=self._message if lost else "")
+        faults = int(r["faults"])
         return LoopStats(
-            ticks=int(r[_TICKS]),
-            missed=int(r[_MISSED]),
-            stale=int(r[_STALE]),
+            ticks=int(r["ticks"]),
+            missed=int(r["missed"]),
+            stale=int(r["stale"]),
             link_lost=lost,
-            faults=faults,
+            faults=[f"device fault 0x{faults:x}"] if faults else [],
             message=self._message if lost else "",
-            priority="SCHED_FIFO 40" if r[_FIFO] else "normal",
+            priority="SCHED_FIFO" if r["fifo"] else "normal",
         )
 
     def recent_periods(self, seconds: float) -> np.ndarray:
-        n_total = self._count.value
-        n = min(n_total, _RING, int(seconds / self.period) + 1)
-        idx = np.arange(n_total - n, n_total) % _RING
-        return np.diff(np.frombuffer(self._starts, dtype=np.float64)[idx])
+        """Periods between the child's tick starts of the last ``seconds``, s."""
+        return self._ring.recent_periods(seconds, self.period)

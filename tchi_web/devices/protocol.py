@@ -24,6 +24,8 @@ import zlib
 from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
 
+from tchi_web.core.errors import ParameterError, TchiError
+
 __all__ = [
     "HEADER",
     "MAGIC",
@@ -83,7 +85,7 @@ _SAMPLE = struct.Struct("<3i3fIHH")  # counts, applied tensions N, command age Â
 _COMMAND = struct.Struct("<B3f")  # mode, three values
 
 
-class FrameError(ValueError):
+class FrameError(TchiError):
     """A frame that is truncated, has a bad magic, version, length or CRC."""
 
 
@@ -148,7 +150,7 @@ class Command:
 def encode(type_: int, seq: int, timestamp_us: int, payload: bytes = b"") -> bytes:
     """One frame's bytes."""
     if len(payload) > MAX_PAYLOAD:
-        raise ValueError(f"payload of {len(payload)} bytes is over {MAX_PAYLOAD}")
+        raise ParameterError(f"payload of {len(payload)} bytes is over {MAX_PAYLOAD}")
     head = HEADER.pack(
         MAGIC,
         VERSION,

@@ -1,4 +1,9 @@
-"""Crash-safe recording of every servo tick, reading it back, CSV export, and replay.
+"""The record of one servo tick, its one column schema, crash-safe recording, CSV, and replay.
+
+`TickState` is what the loop did on one tick: the rendering `HapticStep` plus the device's side
+(cable lengths, mode, ramp gain, safe state, faults, sequence). `COLUMNS` is the one list of the
+columns a tick is stored as; the binary rows of a recording (`ROW_DTYPE`), the servo process's
+shared memory and the CSV export (`CSV_COLUMNS`) all derive from it.
 
 A recording (``.tchi``) is a header (magic ``TCHIREC1``, a length-prefixed JSON description of
 the columns and the names behind the small integer codes) followed by fixed-size little-endian
@@ -14,61 +19,162 @@ import json
 import os
 import struct
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from tchi_web.core import Geometry, HardwareSpec, TensionLimits, inverse_kinematics
-from tchi_web.devices.device import DeviceSample, DeviceStatus, HapticDevice, tchi_specs
+from tchi_web.core import Geometry, HardwareSpec, TchiError, TensionLimits, inverse_kinematics
+from tchi_web.devices.device import DeviceSample, DeviceStatus, HapticDevice, Vec, tchi_specs
 from tchi_web.devices.protocol import Fault, Status
-from tchi_web.haptics.trajectory import SIMULATE_COLUMNS
+from tchi_web.devices.registry import DeviceURI, register_device
+from tchi_web.haptics.scene import HapticStep, Scene
 
-__all__ = ["COLUMNS", "Recorder", "Recording", "ReplayDevice", "read_recording"]
+__all__ = [
+    "COLUMNS",
+    "CSV_COLUMNS",
+    "LAYERS",
+    "MODES",
+    "ROW_DTYPE",
+    "Column",
+    "Mode",
+    "Recorder",
+    "Recording",
+    "RecordingError",
+    "ReplayDevice",
+    "TickState",
+    "read_recording",
+    "tick_values",
+    "ticks_to_rows",
+]
 
 MAGIC = b"TCHIREC1"
-COLUMNS = (
-    "t",
-    "x",
-    "y",
-    "z",
-    "L1",
-    "L2",
-    "L3",
-    "proxy_x",
-    "proxy_y",
-    "proxy_z",
-    "fd_x",
-    "fd_y",
-    "fd_z",
-    "fr_x",
-    "fr_y",
-    "fr_z",
-    "t1",
-    "t2",
-    "t3",
-    "depth",
-    "feasible",
-    "in_contact",
-    "mode",
-    "layer",
-    "object",
-    "faults",
-    "seq",
-)
-"""t (s since the start), fingertip (m), cable lengths (m), proxy (m), desired and rendered force
-(N), tensions (N), depth (m), flags, codes of mode / layer / object, device faults, sequence."""
-ROW = struct.Struct("<20d5BHI")
+Mode = Literal["force", "position", "combined"]
+MODES: tuple[Mode, ...] = ("force", "position", "combined")
 LAYERS = ("", "skin", "tissue", "bone", "surface")
-MODES = ("force", "position", "combined")
-CSV_COLUMNS = (*SIMULATE_COLUMNS, "L1", "L2", "L3", "mode", "faults", "t_ms")
-"""The CSV export: the columns of ``tchi-web simulate``, then lengths, mode, faults and time in
-ms (the paper's Figure 7 axis)."""
+FLUSH_S = 0.05
+"""Rows are handed to the kernel at least this often (s): what a SIGKILL can lose."""
+
+
+class RecordingError(TchiError):
+    """A file that is not a readable tchi-web recording."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TickState:
+    """What the servo loop did on one tick (SI units).
+
+    Attributes:
+        step: the rendering: fingertip, proxy, desired and rendered force, tensions, contact.
+        lengths: cable lengths the device reported, m.
+        mode: the control mode.
+        gain: the force ramp's gain, 0..1.
+        safe: t_min was commanded because of a stale sample, a fault or the base plane.
+        faults: the device's fault bits.
+        seq: the device sample's sequence number (0 when there was none).
+    """
+
+    step: HapticStep
+    lengths: Vec
+    mode: Mode = "force"
+    gain: float = 1.0
+    safe: bool = False
+    faults: int = 0
+    seq: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Column:
+    """One stored column: name, numpy type (little-endian), unit and meaning."""
+
+    name: str
+    dtype: str
+    unit: str
+    doc: str
+
+
+def _vector(names: str, unit: str, doc: str) -> tuple[Column, ...]:
+    return tuple(Column(n, "<f8", unit, doc) for n in names.split())
+
+
+COLUMNS: tuple[Column, ...] = (
+    Column("t", "<f8", "s", "time since the start of the run"),
+    *_vector("x y z", "m", "fingertip P, frame {0}"),
+    *_vector("L1 L2 L3", "m", "cable lengths"),
+    *_vector("proxy_x proxy_y proxy_z", "m", "proxy of the deepest contact (P when free)"),
+    *_vector("fd_x fd_y fd_z", "N", "desired force"),
+    *_vector("fr_x fr_y fr_z", "N", "rendered force"),
+    *_vector("t1 t2 t3", "N", "commanded cable tensions"),
+    Column("depth", "<f8", "m", "deepest penetration"),
+    Column("feasible", "u1", "", "1 when the desired force was renderable as it was"),
+    Column("in_contact", "u1", "", "1 when an object was touched"),
+    Column("mode", "u1", "", "control mode, a code into the header's modes"),
+    Column("layer", "u1", "", "tissue layer touched, a code into the header's layers"),
+    Column("object", "u1", "", "object touched, a code into the header's objects"),
+    Column("faults", "<u2", "", "device fault bits"),
+    Column("seq", "<u4", "", "device sample sequence number (0: no sample, t_min commanded)"),
+)
+"""The one column list of a tick (see `TickState`)."""
+
+ROW_DTYPE = np.dtype([(c.name, c.dtype) for c in COLUMNS])
+"""A binary row: the packed little-endian structured type of `COLUMNS` (171 bytes)."""
+_ROW = struct.Struct(
+    "<" + "".join({"<f8": "d", "u1": "B", "<u2": "H", "<u4": "I"}[c.dtype] for c in COLUMNS)
+)
+_CODED = {"mode": "modes", "layer": "layers", "object": "objects"}
+CSV_COLUMNS = tuple(c.name for c in COLUMNS)
+"""The CSV export's header: `COLUMNS` by name, the coded columns written as their names."""
+
+
+def tick_values(tick: TickState, objects: Sequence[str]) -> tuple:
+    """A tick's values in `COLUMNS` order (codes for mode, layer and object)."""
+    s = tick.step
+    return (
+        s.t,
+        *s.position,
+        *tick.lengths,
+        *s.proxy,
+        *s.desired,
+        *s.rendered,
+        *s.tensions,
+        s.depth,
+        s.feasible,
+        s.in_contact,
+        MODES.index(tick.mode),
+        LAYERS.index(s.layer),
+        objects.index(s.object) if s.object in objects else 0,
+        tick.faults & 0xFFFF,
+        tick.seq & 0xFFFFFFFF,
+    )
+
+
+def ticks_to_rows(ticks: Iterable[TickState], objects: Sequence[str]) -> np.ndarray:
+    """Ticks as an (N,) array of `ROW_DTYPE`; ``objects`` are the codes' names ("" first)."""
+    return np.array([tick_values(t, objects) for t in ticks], dtype=ROW_DTYPE)
+
+
+def _header(objects: Sequence[str], meta: dict | None) -> dict:
+    return {
+        "columns": [c.name for c in COLUMNS],
+        "units": [c.unit for c in COLUMNS],
+        "objects": list(objects),
+        "layers": list(LAYERS),
+        "modes": list(MODES),
+        "row_bytes": ROW_DTYPE.itemsize,
+        **(meta or {}),
+    }
 
 
 class Recorder:
-    """Appends tick rows to ``path``; flushed to the kernel every ``flush_s`` seconds."""
+    """Appends ticks to ``path``; handed to the kernel every ``flush_s`` seconds.
+
+    Args:
+        path: the ``.tchi`` file (created or truncated).
+        objects: the scene's object names, in order (their codes are 1, 2, ...).
+        meta: more header entries (scene, device, mode, rate).
+    """
 
     def __init__(
         self,
@@ -76,19 +182,11 @@ class Recorder:
         *,
         objects: Sequence[str],
         meta: dict | None = None,
-        flush_s: float = 0.05,
+        flush_s: float = FLUSH_S,
     ):
         self.path = Path(path)
         self.objects = ("", *objects)
-        header = {
-            "columns": COLUMNS,
-            "objects": self.objects,
-            "layers": LAYERS,
-            "modes": MODES,
-            "row_bytes": ROW.size,
-            **(meta or {}),
-        }
-        blob = json.dumps(header).encode()
+        blob = json.dumps(_header(self.objects, meta)).encode()
         self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         os.write(self.fd, MAGIC + struct.pack("<I", len(blob)) + blob)
         self.buffer = bytearray()
@@ -96,41 +194,9 @@ class Recorder:
         self.last_flush = time.monotonic()
         self.rows = 0
 
-    def append(
-        self,
-        t: float,
-        position,
-        lengths,
-        proxy,
-        desired,
-        rendered,
-        tensions,
-        depth: float,
-        feasible: bool,
-        in_contact: bool,
-        mode: int,
-        layer: str,
-        obj: str,
-        faults: int,
-        seq: int,
-    ) -> None:
-        self.buffer += ROW.pack(
-            t,
-            *position,
-            *lengths,
-            *proxy,
-            *desired,
-            *rendered,
-            *tensions,
-            depth,
-            feasible,
-            in_contact,
-            mode,
-            LAYERS.index(layer),
-            self.objects.index(obj),
-            faults & 0xFFFF,
-            seq & 0xFFFFFFFF,
-        )
+    def append(self, tick: TickState) -> None:
+        """Buffer one tick; hand the buffer to the kernel when ``flush_s`` has passed."""
+        self.buffer += _ROW.pack(*tick_values(tick, self.objects))
         self.rows += 1
         now = time.monotonic()
         if now - self.last_flush >= self.flush_s:
@@ -149,55 +215,53 @@ class Recorder:
 
 @dataclass
 class Recording:
-    """A recording read back: ``data`` maps each of `COLUMNS` to a (N,) array."""
+    """A recording read back: ``meta`` (the header) and ``data``, an (N,) array of
+    `ROW_DTYPE` (``data["t"]`` is the time column, s)."""
 
     meta: dict
-    data: dict[str, np.ndarray]
+    data: np.ndarray
 
     def __len__(self) -> int:
-        return len(self.data["t"])
+        return len(self.data)
+
+    @classmethod
+    def from_ticks(
+        cls, ticks: Iterable[TickState], objects: Sequence[str], meta: dict | None = None
+    ) -> Recording:
+        """A recording held in memory (``objects``: the scene's object names, in order)."""
+        names = ("", *objects)
+        return cls(_header(names, meta), ticks_to_rows(ticks, names))
 
     def to_csv(self, path: str | Path) -> None:
-        """Export with `CSV_COLUMNS` (names for object, layer and mode)."""
-        objects, layers, modes = self.meta["objects"], self.meta["layers"], self.meta["modes"]
-        d = self.data
+        """Write `CSV_COLUMNS`, with names for the coded columns."""
+        names = {c: self.meta[key] for c, key in _CODED.items()}
+        columns = [self.data[c].tolist() for c in CSV_COLUMNS]
+        for k, c in enumerate(CSV_COLUMNS):
+            if c in names:
+                columns[k] = [names[c][code] for code in columns[k]]
         with open(path, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(CSV_COLUMNS)
-            for i in range(len(self)):
-                row = []
-                for c in CSV_COLUMNS:
-                    if c == "object":
-                        row.append(objects[int(d["object"][i])])
-                    elif c == "layer":
-                        row.append(layers[int(d["layer"][i])])
-                    elif c == "mode":
-                        row.append(modes[int(d["mode"][i])])
-                    elif c == "t_ms":
-                        row.append(round(1e3 * float(d["t"][i]), 3))
-                    elif c in ("feasible", "in_contact", "faults"):
-                        row.append(int(d[c][i]))
-                    else:
-                        row.append(float(d[c][i]))
-                w.writerow(row)
+            w.writerows(zip(*columns, strict=True))
 
 
 def read_recording(path: str | Path) -> Recording:
-    """Read a recording, including one cut short by a crash (a partial last row is dropped)."""
+    """Read a recording, including one cut short by a crash (a partial last row is dropped).
+
+    Raises:
+        RecordingError: not a tchi-web recording, or its header is damaged.
+    """
     raw = Path(path).read_bytes()
     if raw[:8] != MAGIC or len(raw) < 12:
-        raise ValueError(f"{path}: not a tchi-web recording")
+        raise RecordingError(f"{path}: not a tchi-web recording")
     (size,) = struct.unpack_from("<I", raw, 8)
-    meta = json.loads(raw[12 : 12 + size])
+    try:
+        meta = json.loads(raw[12 : 12 + size])
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise RecordingError(f"{path}: the recording's header is damaged") from None
     body = raw[12 + size :]
-    n = len(body) // ROW.size
-    dtype = np.dtype(
-        [(c, "<f8") for c in COLUMNS[:20]]
-        + [(c, "u1") for c in COLUMNS[20:25]]
-        + [("faults", "<u2"), ("seq", "<u4")]
-    )
-    rows = np.frombuffer(body[: n * ROW.size], dtype=dtype)
-    return Recording(meta, {c: rows[c].copy() for c in COLUMNS})
+    n = len(body) // ROW_DTYPE.itemsize
+    return Recording(meta, np.frombuffer(body, dtype=ROW_DTYPE, count=n).copy())
 
 
 class ReplayDevice(HapticDevice):
@@ -213,7 +277,7 @@ class ReplayDevice(HapticDevice):
     ):
         self.recording = read_recording(path)
         if len(self.recording) == 0:
-            raise ValueError(f"{path}: the recording has no rows")
+            raise RecordingError(f"{path}: the recording has no rows")
         self.geometry, self.hardware = geometry, hardware
         self.specs = tchi_specs(f"replay of {path}", geometry, hardware, limits, rate_hz)
         d = self.recording.data
@@ -222,7 +286,7 @@ class ReplayDevice(HapticDevice):
         self.elapsed = 0.0
         self._status = DeviceStatus()
         self._seq = 0
-        self.applied = (limits.t_min,) * 3
+        self.applied: Vec = (limits.t_min,) * 3
 
     @property
     def duration_s(self) -> float:
@@ -240,20 +304,26 @@ class ReplayDevice(HapticDevice):
     def read(self) -> DeviceSample:
         p = [float(np.interp(self.elapsed, self.times, self.points[:, k])) for k in range(3)]
         lengths = inverse_kinematics(self.geometry, p)
+        counts = self.hardware.counts_from_lengths(lengths)
         self._seq += 1
         return DeviceSample(
             t=time.monotonic(),
             seq=self._seq,
-            counts=tuple(self.hardware.counts_from_lengths(lengths).tolist()),
-            lengths=tuple(lengths.tolist()),
+            counts=(int(counts[0]), int(counts[1]), int(counts[2])),
+            lengths=(float(lengths[0]), float(lengths[1]), float(lengths[2])),
             applied=self.applied,
             status=Status.ENABLED,
             faults=Fault.NONE,
         )
 
     def command(self, tensions: Sequence[float]) -> None:
-        self.applied = tuple(float(t) for t in tensions)
+        self.applied = (float(tensions[0]), float(tensions[1]), float(tensions[2]))
 
     @property
     def status(self) -> DeviceStatus:
         return self._status
+
+
+@register_device("replay", example="replay://FILE.tchi")
+def _open_replay(uri: DeviceURI, scene: Scene, rate_hz: float) -> HapticDevice:
+    return ReplayDevice(uri.address, scene.geometry, scene.hardware, scene.limits, rate_hz)

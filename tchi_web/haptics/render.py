@@ -24,12 +24,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tchi_web.core.errors import ParameterError
 from tchi_web.haptics.mesh import MeshIndex
 
 __all__ = [
+    "DEFAULT_MATERIAL",
     "Contact",
     "Corner",
     "Friction",
+    "Material",
     "PlaneWall",
     "ProxyMesh",
     "Ramp",
@@ -52,10 +55,39 @@ class Friction:
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.dynamic <= self.static) or not math.isfinite(self.static):
-            raise ValueError(
+            raise ParameterError(
                 f"friction needs 0 <= dynamic <= static, got static={self.static}, "
                 f"dynamic={self.dynamic}"
             )
+
+
+@dataclass(frozen=True, kw_only=True)
+class Material:
+    """How a mesh object feels: the one set of defaults of `ProxyMesh` and of scene files.
+
+    Attributes:
+        stiffness: spring between device point and proxy, N/m.
+        damping: normal damping in contact, N·s/m.
+        friction: Coulomb friction at the proxy.
+        shading: interpolate vertex normals for the force direction.
+        max_force: cap on the normal force, N.
+    """
+
+    stiffness: float = 800.0
+    damping: float = 0.5
+    friction: Friction = field(default_factory=Friction)
+    shading: bool = True
+    max_force: float = 15.0
+
+    def as_kwargs(self) -> dict:
+        """The fields as keyword arguments of `ProxyMesh`."""
+        return {
+            f: getattr(self, f)
+            for f in ("stiffness", "damping", "friction", "shading", "max_force")
+        }
+
+
+DEFAULT_MATERIAL = Material()
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -70,9 +102,11 @@ class Ramp:
 
     def __post_init__(self) -> None:
         if not self.coefficients or any(not math.isfinite(c) or c < 0 for c in self.coefficients):
-            raise ValueError(f"ramp coefficients must be finite and >= 0, got {self.coefficients}")
+            raise ParameterError(
+                f"ramp coefficients must be finite and >= 0, got {self.coefficients}"
+            )
         if not (math.isfinite(self.max_force) and self.max_force > 0):
-            raise ValueError(f"ramp max_force must be > 0 N, got {self.max_force}")
+            raise ParameterError(f"ramp max_force must be > 0 N, got {self.max_force}")
 
     def __call__(self, depth: float) -> float:
         """Force magnitude, N, at penetration ``depth`` (m, >= 0)."""
@@ -118,7 +152,7 @@ class Tissue:
         ):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0 or (name == "bone_margin" and value == 0):
-                raise ValueError(f"tissue {name} must be a finite number > 0, got {value}")
+                raise ParameterError(f"tissue {name} must be a finite number > 0, got {value}")
 
     def force(self, depth: float, bone_depth: float, factor: float) -> tuple[float, str]:
         """Normal force (N) and layer name at ``depth`` (m) with bone at ``bone_depth`` (m)."""
@@ -145,9 +179,9 @@ class Region:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.radius) and self.radius > 0):
-            raise ValueError(f"region radius must be > 0 m, got {self.radius}")
+            raise ParameterError(f"region radius must be > 0 m, got {self.radius}")
         if not (math.isfinite(self.factor) and self.factor > 0):
-            raise ValueError(f"region factor must be > 0, got {self.factor}")
+            raise ParameterError(f"region factor must be > 0, got {self.factor}")
 
     def weight(self, q: Sequence[float]) -> float:
         """1 at the centre, 0 beyond the radius."""
@@ -265,11 +299,11 @@ class ProxyMesh:
         name: str,
         index: MeshIndex,
         *,
-        stiffness: float = 800.0,
-        damping: float = 0.0,
-        friction: Friction | None = None,
-        shading: bool = True,
-        max_force: float = 25.0,
+        stiffness: float = DEFAULT_MATERIAL.stiffness,
+        damping: float = DEFAULT_MATERIAL.damping,
+        friction: Friction = DEFAULT_MATERIAL.friction,
+        shading: bool = DEFAULT_MATERIAL.shading,
+        max_force: float = DEFAULT_MATERIAL.max_force,
         tissue: Tissue | None = None,
         bone_depth: np.ndarray | None = None,
         regions: Sequence[Region] = (),
@@ -278,13 +312,13 @@ class ProxyMesh:
         self.index = index
         self.stiffness = float(stiffness)
         self.damping = float(damping)
-        self.friction = friction or Friction()
+        self.friction = friction
         self.shading = shading
         self.max_force = float(max_force)
         self.tissue = tissue
         self.bone_depth = None if bone_depth is None else np.asarray(bone_depth, float).tolist()
         if tissue is not None and self.bone_depth is None:
-            raise ValueError(f"{name}: tissue rendering needs the bone depth of every vertex")
+            raise ParameterError(f"{name}: tissue rendering needs the bone depth of every vertex")
         self.regions = tuple(regions)
         self.proxy: Vec = (math.nan, math.nan, math.nan)
         self.faces: list[int] = []
@@ -592,5 +626,5 @@ def _on_segment(x: Vec, p1: np.ndarray, p2: np.ndarray) -> Vec:
 def _unit(v: Sequence[float], name: str) -> Vec:
     norm = math.sqrt(sum(float(c) ** 2 for c in v))
     if len(v) != 3 or not math.isfinite(norm) or norm == 0.0:
-        raise ValueError(f"{name} must be a finite non-zero 3-vector, got {list(v)}")
+        raise ParameterError(f"{name} must be a finite non-zero 3-vector, got {list(v)}")
     return float(v[0]) / norm, float(v[1]) / norm, float(v[2]) / norm

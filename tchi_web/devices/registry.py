@@ -1,0 +1,277 @@
+"""Device URIs: the one registry of schemes, used by the device factory, the servo process and
+the command line.
+
+A device is named by a URI: ``sim?script=palpate``, ``udp://127.0.0.1:9000``,
+``serial:///dev/ttyACM0?baud=921600``, ``replay://run.tchi``. Each scheme is registered once,
+where its device is defined, with the options it takes and an example for error messages:
+
+- `register_device` for a device of its own (``sim``, ``replay``): a function that opens it;
+- `register_transport` for a byte transport to firmware (``udp``, ``serial``): a class with
+  ``connect`` (host side) and ``listen`` (the emulator's side); its devices are `LinkDevice`
+  over it, speaking protocol v1.
+
+`parse_device_uri` checks a URI against the registry (scheme, address, options) without opening
+anything; `open_device` opens it for a scene; `listen_transport` opens a transport's device
+side for ``tchi-web emulate``. Adding a transport is one class with `register_transport`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol
+from urllib.parse import parse_qs, urlparse
+
+from tchi_web.core import TchiError
+from tchi_web.devices.protocol import Frame, LinkStats
+
+if TYPE_CHECKING:
+    from tchi_web.devices.device import HapticDevice
+    from tchi_web.haptics.scene import Scene
+
+__all__ = [
+    "DeviceError",
+    "DeviceURI",
+    "Transport",
+    "TransportClass",
+    "listen_transport",
+    "open_device",
+    "parse_device_uri",
+    "register_device",
+    "register_transport",
+    "schemes",
+]
+
+
+class DeviceError(TchiError):
+    """A device URI or option that cannot be used, or a device that cannot be opened."""
+
+
+@dataclass(frozen=True)
+class DeviceURI:
+    """A parsed device URI.
+
+    Attributes:
+        text: the URI as given.
+        scheme: ``sim``, ``udp``, ``serial``, ``replay`` or a registered one.
+        address: what follows ``scheme://`` up to the query ("" for ``sim``).
+        options: the query's ``key=value`` pairs (the last value of a repeated key).
+    """
+
+    text: str
+    scheme: str
+    address: str
+    options: dict[str, str] = field(default_factory=dict)
+
+    def fail(self, problem: str) -> DeviceError:
+        """A `DeviceError` naming this URI."""
+        return DeviceError(f"device URI {self.text!r}: {problem}")
+
+    def number(self, key: str, default: float, unit: str) -> float:
+        """Option ``key`` as a number (``unit`` for the message), or ``default``."""
+        try:
+            return float(self.options.get(key, default))
+        except ValueError:
+            raise self.fail(f"{key} must be a number ({unit})") from None
+
+    def whole(self, key: str, default: int) -> int:
+        """Option ``key`` as a whole number, or ``default``."""
+        try:
+            return int(self.options.get(key, default))
+        except ValueError:
+            raise self.fail(f"{key} must be a whole number") from None
+
+    def host_port(self) -> tuple[str, int]:
+        """``HOST:PORT`` of the address (port 0 allowed, for listening on any free port)."""
+        parsed = urlparse(f"//{self.address}")
+        try:
+            port = parsed.port
+        except ValueError:
+            port = None
+        if not parsed.hostname or port is None:
+            raise self.fail(f"{self.scheme} needs HOST:PORT, e.g. {self.scheme}://127.0.0.1:9000")
+        return parsed.hostname, port
+
+
+class Transport(Protocol):
+    """Frames to and from one peer (protocol v1, see ``docs/protocol.md``).
+
+    Attributes:
+        name: the scheme.
+        stats: the receiving end's counters.
+        error: "" while the transport works; what failed once its I/O has failed for good
+            (a serial port unplugged), which `LinkDevice` reports as a lost link.
+    """
+
+    name: str
+    stats: LinkStats
+    error: str
+
+    def send(self, data: bytes) -> None:
+        """Send one frame's bytes (never blocks; a full buffer drops it)."""
+        ...
+
+    def receive(self) -> list[Frame]:
+        """Every intact frame that has arrived since the last call (never blocks)."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class TransportClass(Protocol):
+    """What `register_transport` needs of a transport class."""
+
+    def connect(self, uri: DeviceURI) -> Transport:
+        """The host side: a transport to the device at ``uri``."""
+        ...
+
+    def listen(self, uri: DeviceURI) -> tuple[Transport, str]:
+        """The device side (the emulator): a transport and the URI a host should use."""
+        ...
+
+
+DeviceOpener = Callable[["DeviceURI", "Scene", float], "HapticDevice"]
+
+
+@dataclass(frozen=True)
+class _Scheme:
+    name: str
+    example: str
+    options: tuple[str, ...]
+    open: DeviceOpener
+    needs_address: bool
+    check: Callable[[DeviceURI], object] | None = None
+    transport: TransportClass | None = None
+
+
+_SCHEMES: dict[str, _Scheme] = {}
+
+
+def schemes() -> dict[str, str]:
+    """Registered schemes -> an example URI each."""
+    _load_builtins()
+    return {name: s.example for name, s in _SCHEMES.items()}
+
+
+def _add(scheme: _Scheme) -> None:
+    if scheme.name in _SCHEMES and _SCHEMES[scheme.name].open is not scheme.open:
+        raise DeviceError(f"device scheme {scheme.name!r} is registered twice")
+    _SCHEMES[scheme.name] = scheme
+
+
+def register_device(
+    scheme: str,
+    *,
+    example: str,
+    options: Sequence[str] = (),
+    needs_address: bool = True,
+    check: Callable[[DeviceURI], object] | None = None,
+) -> Callable[[DeviceOpener], DeviceOpener]:
+    """Register a function ``(uri, scene, rate_hz) -> HapticDevice`` that opens ``scheme``.
+
+    Args:
+        example: a URI of this scheme, shown when a URI is wrong.
+        options: the query keys it takes (any other is an error).
+        needs_address: the URI must have ``scheme://ADDRESS``.
+        check: validates a URI's address and options before anything opens.
+    """
+
+    def add(opener: DeviceOpener) -> DeviceOpener:
+        _add(_Scheme(scheme, example, tuple(options), opener, needs_address, check))
+        return opener
+
+    return add
+
+
+def register_transport(
+    scheme: str,
+    *,
+    example: str,
+    options: Sequence[str] = (),
+    check: Callable[[DeviceURI], object] | None = None,
+) -> Callable[[type], type]:
+    """Register a transport class for ``scheme``: its devices are `LinkDevice` over it.
+
+    The class provides ``connect(uri) -> Transport`` and ``listen(uri) -> (Transport, str)``
+    as class methods (see `Transport`); ``check`` validates an address before anything opens.
+    """
+
+    def add(cls: type) -> type:
+        transport: TransportClass = cls  # type: ignore[assignment]
+
+        def open_link(uri: DeviceURI, scene: Scene, rate_hz: float) -> HapticDevice:
+            from tchi_web.devices.link import LinkDevice
+
+            return LinkDevice(
+                transport.connect(uri),
+                uri.text,
+                scene.geometry,
+                scene.hardware,
+                scene.limits,
+                rate_hz=rate_hz,
+            )
+
+        _add(_Scheme(scheme, example, tuple(options), open_link, True, check, transport))
+        return cls
+
+    return add
+
+
+def _load_builtins() -> None:
+    """Import the modules that register the bundled schemes (sim, replay, udp, serial)."""
+    import tchi_web.devices.device
+    import tchi_web.devices.link
+    import tchi_web.devices.recording  # noqa: F401
+
+
+def parse_device_uri(text: str) -> DeviceURI:
+    """Check a device URI against the registry without opening anything.
+
+    Raises:
+        DeviceError: unknown scheme, missing or bad address, unknown or malformed option.
+    """
+    _load_builtins()
+    scheme_text, sep, rest = text.partition("://")
+    if not sep:
+        scheme_text, _, query = text.partition("?")
+        address = ""
+    else:
+        address, _, query = rest.partition("?")
+    try:
+        options = {k: v[-1] for k, v in parse_qs(query, strict_parsing=bool(query)).items()}
+    except ValueError:
+        options = None
+    usage = ", ".join(s.example for s in _SCHEMES.values())
+    scheme = _SCHEMES.get(scheme_text)
+    if scheme is None:
+        raise DeviceError(f"device URI {text!r}: use {usage}")
+    uri = DeviceURI(text, scheme_text, address, options or {})
+    if options is None:
+        raise uri.fail("the options must be key=value pairs joined by &")
+    if scheme.needs_address and not address:
+        raise uri.fail(f"{scheme_text} needs an address, e.g. {scheme.example}")
+    if not scheme.needs_address and sep:
+        raise uri.fail(f"{scheme_text} takes no address, e.g. {scheme.example}")
+    unknown = sorted(set(uri.options) - set(scheme.options))
+    if unknown:
+        allowed = ", ".join(scheme.options) or "none"
+        raise uri.fail(f"unknown option {unknown[0]!r} (options: {allowed})")
+    if scheme.check is not None:
+        scheme.check(uri)
+    return uri
+
+
+def open_device(text: str, scene: Scene, *, rate_hz: float = 1000.0) -> HapticDevice:
+    """The device behind a URI, for a scene (unopened: the servo loop opens it)."""
+    uri = parse_device_uri(text)
+    return _SCHEMES[uri.scheme].open(uri, scene, rate_hz)
+
+
+def listen_transport(text: str) -> tuple[Transport, str]:
+    """The device side of a transport URI, for the emulator: (transport, URI for the host)."""
+    uri = parse_device_uri(text)
+    transport = _SCHEMES[uri.scheme].transport
+    if transport is None:
+        listenable = ", ".join(s.example for s in _SCHEMES.values() if s.transport)
+        raise uri.fail(f"cannot listen on {uri.scheme}: use {listenable}")
+    return transport.listen(uri)
