@@ -13,6 +13,7 @@ import math
 import os
 import sys
 from collections.abc import Callable, Sequence
+from typing import NoReturn
 
 import numpy as np
 
@@ -22,6 +23,7 @@ from tchi_web.core import (
     HardwareSpec,
     TchiError,
     TensionLimits,
+    VecLike,
     check_force,
     forward_kinematics,
     inverse_kinematics,
@@ -38,7 +40,7 @@ class UsageError(TchiError):
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, not argparse's usage block
+    def error(self, message: str) -> NoReturn:  # one line, not argparse's usage block
         raise UsageError(f"{self.prog}: {message}")
 
 
@@ -149,7 +151,7 @@ def _solve(args: argparse.Namespace) -> int:
         )
         return 0
 
-    def vec(v: Sequence[float], unit: str) -> str:
+    def vec(v: VecLike, unit: str) -> str:
         return "(" + ", ".join(f"{c:+.4f}" for c in v) + f") {unit}"
 
     verdict = {True: "feasible", False: "NOT feasible"}
@@ -575,7 +577,7 @@ _COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``tchi-web`` argument parser with all its subcommands."""
-    parser = _Parser(prog="tchi-web", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="tchi-web", description=(__doc__ or "tchi-web").splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for add in _COMMANDS:
         add(sub)

@@ -14,7 +14,9 @@ def back():
 
 
 def test_triangle_count_and_levels(back):
-    assert len(back.skin.faces) + len(back.spine.faces) >= 100_000
+    # The README's figures: 52,576 skin and 97,920 spine triangles (the generator is
+    # deterministic).
+    assert (len(back.skin.faces), len(back.spine.faces)) == (52_576, 97_920)
     assert list(back.landmarks) == list(LEVELS)
     assert LEVELS[0] == "C7" and LEVELS[12] == "T12" and LEVELS[-1] == "L5" and len(LEVELS) == 18
 
@@ -22,11 +24,11 @@ def test_triangle_count_and_levels(back):
 def test_spine_proportions(back):
     c7 = np.array(back.landmarks["C7"]["bone"])
     l5 = np.array(back.landmarks["L5"]["bone"])
-    assert 0.45 <= np.linalg.norm(l5 - c7) <= 0.5
+    assert np.linalg.norm(l5 - c7) == pytest.approx(0.46, abs=0.0005)  # the README's 0.46 m
     for label, mark in back.landmarks.items():
         bone, skin, normal = (np.array(mark[k]) for k in ("bone", "skin", "normal"))
         depth = np.linalg.norm(skin - bone)
-        assert 0.005 <= depth <= 0.015, (label, depth)
+        assert 0.0066 <= depth <= 0.00875, (label, depth)  # the README's 6.6-8.7 mm
         assert np.linalg.norm(normal) == pytest.approx(1.0)
         assert normal[1] < -0.8, label  # outward, towards the base
         assert np.dot(skin - bone, normal) > 0.95 * depth  # the skin point is above the bone
@@ -34,7 +36,8 @@ def test_spine_proportions(back):
 
 def test_skin_faces_the_base_inside_the_triangle(back):
     v = back.skin.vertices
-    assert 0.25 <= v[:, 1].min() and v[:, 1].max() <= 0.5
+    assert v[:, 1].min() == pytest.approx(0.256, abs=5e-4)  # the README's y = 0.256-0.352 m
+    assert v[:, 1].max() == pytest.approx(0.352, abs=5e-4)
     g = Geometry(back.parameters.lx, back.parameters.lz)
     inside = (v[:, 0] < 0) & (v[:, 2] < 0) & (v[:, 2] > -g.lz / g.lx * v[:, 0] - g.lz)
     assert inside.all()
@@ -79,7 +82,7 @@ def test_most_contact_forces_are_renderable_where_students_palpate(back):
     sites = np.array([s["skin"] for s in back.sites.values()])
     near_sites = np.min(np.linalg.norm(index.vertices[:, None] - sites[None], axis=2), axis=1)
     assert ok[near_sites < 0.03].mean() > 0.9
-    assert ok.mean() > 0.6
+    assert ok.mean() == pytest.approx(0.76, abs=0.005)  # the README's 76% of the skin
 
 
 def test_generation_reproduces_the_committed_assets(back):

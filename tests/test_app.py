@@ -13,11 +13,10 @@ import time
 import numpy as np
 import pytest
 from conftest import CHROMIUM_FLAGS, ROOT
+from playwright import sync_api as playwright
 
 from tchi_web.app.server import TchiApp
 from tchi_web.haptics.scene import SCENES
-
-playwright = pytest.importorskip("playwright.sync_api")
 
 SHOTS = ROOT / "out" / "screenshots"
 TOKEN = "test-token"
@@ -321,3 +320,15 @@ def test_serve_bad_arguments(cli):
     assert run.rc == 2 and "--port" in run.err and len(run.err.strip().splitlines()) == 1
     run = cli("serve", "--scene", "nope.toml")
     assert run.rc == 2 and "no such scene file" in run.err
+
+
+def test_a_departed_instructor_is_forgotten(browser, app):
+    """The role belongs to a connection: when the page goes, so do its role and its panels."""
+    before = set(app.instructors)
+    page = open_page(browser, app.url)
+    unlock(page)
+    (client_id,) = wait_for(lambda: app.instructors - before, what="the role granted")
+    assert client_id in app.panels
+    page.close()
+    wait_for(lambda: client_id not in app.instructors, what="the departed instructor dropped")
+    assert client_id not in app.panels

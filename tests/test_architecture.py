@@ -16,12 +16,31 @@ def layer_of(path: Path) -> int:
     return LAYERS[rel.parts[0].removesuffix(".py")] if rel.parts[0] != "__init__.py" else 0
 
 
-def imports(path: Path):
-    for node in ast.walk(ast.parse(path.read_text())):
+def module_name(path: Path) -> str:
+    rel = path.relative_to(PACKAGE.parent).with_suffix("")
+    parts = list(rel.parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imports(path: Path, source: str | None = None):
+    """Absolute names of the modules ``path`` (or ``source`` as that file) imports, relative
+    imports resolved."""
+    name = module_name(path)
+    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    text = path.read_text() if source is None else source
+    for node in ast.walk(ast.parse(text)):
         if isinstance(node, ast.Import):
             yield from (a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            yield node.module
+        elif isinstance(node, ast.ImportFrom):
+            if node.level == 0:
+                yield node.module or ""
+                continue
+            base = package.split(".")
+            base = base[: len(base) - (node.level - 1)]
+            if node.module:
+                yield ".".join([*base, node.module])
+            else:  # from . import x: each x is a module of that package
+                yield from (".".join([*base, a.name]) for a in node.names)
 
 
 def test_layers_import_only_layers_above():
@@ -45,3 +64,12 @@ def test_numeric_core_imports_without_viser_or_trimesh():
         "import sys, tchi_web; bad = {'viser', 'trimesh'} & set(sys.modules); assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_relative_imports_are_resolved():
+    """The check above sees ``from ..app import x`` as tchi_web.app, so a relative import cannot
+    slip past it."""
+    probe = PACKAGE / "core" / "probe.py"  # never written: its source is given
+    names = list(imports(probe, "from ..app import server\nfrom . import model\n"))
+    assert names == ["tchi_web.app", "tchi_web.core.model"]
+    assert LAYERS[names[0].split(".")[1]] > layer_of(probe)  # what the layer test would refuse

@@ -1,6 +1,7 @@
 """Devices and the servo loop with real parts: emulator processes, UDP, a pty, SIGKILL."""
 
 import csv
+import os
 import random
 import signal
 import socket
@@ -8,13 +9,17 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import ROOT
 
+from tchi_web import Geometry, statics_jacobian
 from tchi_web.devices.device import FingerPhysics, SimulatedDevice, scene_target, scripted_target
-from tchi_web.devices.link import LinkDevice, UdpTransport, _now_us
+from tchi_web.devices.link import LinkDevice, SerialTransport, UdpTransport, _now_us, open_pty
+from tchi_web.devices.process import Seqlock
 from tchi_web.devices.protocol import (
     Command,
     Fault,
@@ -352,7 +357,11 @@ def test_host_killed_mid_run_trips_the_emulator_watchdog(emulator):
     tripped = [s for s in samples if s.faults & Fault.WATCHDOG]
     assert enabled and tripped
     first = tripped[0]
-    assert 0.020 <= first.command_age_us / 1e6 <= 0.022  # tripped within 20 ms (+1 tick)
+    before = samples[samples.index(first) - 1]
+    # It trips on the first tick that finds the last command more than 20 ms old, and not
+    # before: the tick before it was still enabled, within the watchdog period.
+    assert first.command_age_us > 20_000 and not before.faults & Fault.WATCHDOG
+    assert before.status & Status.ENABLED and before.command_age_us <= 20_000
     assert first.applied == pytest.approx((0.22, 0.22, 0.22))
     assert not first.status & Status.ENABLED
 
@@ -418,18 +427,34 @@ def test_paper_figure_7_reproduced(cli, tmp_path):
     )
     assert run.rc == 0, run.err
     rows = list(csv.DictReader(out.open()))
-    col = {
-        k: np.array([float(r[k]) for r in rows])
-        for k in ("t", "x", "y", "z", "fr_x", "fr_y", "fr_z", "t1", "t2", "t3")
-    }
+    keys = ("t", "x", "y", "z", "fd_x", "fd_y", "fd_z", "fr_x", "fr_y", "fr_z", "t1", "t2", "t3")
+    col = {k: np.array([float(r[k]) for r in rows]) for k in keys}
     assert len(rows) == 3000 and col["t"][-1] >= 2.99  # s since the start, one row a tick
+    # The wall as the scene file states it, read here with tomllib, not through the code.
+    wall = tomllib.loads(Path(WALL).read_text())["objects"][0]
+    wall_y, (c1, c2) = wall["point"][1], wall["ramp"]["coefficients"]
+    cap, damping = wall["ramp"]["max_force"], wall["damping"]
     # Positions (7a): mostly +y with small unintended x/z motion.
     assert np.ptp(col["y"]) > 0.1 and np.ptp(col["x"]) < 0.01 and np.ptp(col["z"]) < 0.01
-    # Forces (7b): f_y grows steeply negative at the wall, towards the user (feasible).
+    # Forces (7b): contact exactly where the finger is past the plane, and the desired force is
+    # the paper's polynomial ramp of the depth (plus the wall's damping) along -y.
     touching = np.array([r["in_contact"] == "1" for r in rows])
+    np.testing.assert_array_equal(touching, col["y"] > wall_y)
     assert touching.any() and not touching[:1000].any()
-    assert col["fr_y"][touching].min() < -7.0
-    # Tensions (7c): every cable taut, never below 0.22 N.
+    depth = col["y"][touching] - wall_y
+    vy = np.gradient(col["y"], col["t"])[touching]
+    ramp = np.minimum(c1 * depth + c2 * depth**2, cap)
+    np.testing.assert_allclose(-col["fd_y"][touching], ramp + damping * vy, atol=0.02)
+    assert np.abs(col["fd_x"]).max() == 0.0 and np.abs(col["fd_z"]).max() == 0.0
+    assert col["fr_y"][touching].min() < -0.95 * cap  # "the y force increases greatly"
+    # The rendered force is what the tensions make: F = A T (eq. 8), at every row.
+    g = Geometry(0.8, 0.9)
+    for k in range(0, len(rows), 50):
+        A = statics_jacobian(g, (col["x"][k], col["y"][k], col["z"][k]))
+        T = np.array([col["t1"][k], col["t2"][k], col["t3"][k]])
+        F = np.array([col["fr_x"][k], col["fr_y"][k], col["fr_z"][k]])
+        np.testing.assert_allclose(A @ T, F, atol=1e-9)
+    # Tensions (7c): every cable taut, never below the paper's 0.22 N.
     assert min(col["t1"].min(), col["t2"].min(), col["t3"].min()) >= 0.22
 
 
@@ -614,3 +639,93 @@ def test_protocol_document_matches_the_code():
     for flag in protocol.Fault:
         if flag:
             assert f"bit {flag.value.bit_length() - 1} {flag.name}" in text
+
+
+# ------------------------------------------------------------------ process and thread edges
+
+
+def test_a_reader_never_returns_a_half_written_row():
+    """The writer (the servo process) can be descheduled half way through a row; a reader
+    must then keep the last consistent row, never the mix."""
+    lock = Seqlock(np.dtype([("a", "<f8"), ("b", "<f8")]))
+    fresh = Seqlock.__new__(Seqlock)  # a second reader of the same memory, as in the parent
+    fresh.__setstate__(lock.__getstate__())
+    assert lock.read() is None
+    lock.write((1.0, 1.0))
+    assert tuple(lock.read()) == (1.0, 1.0)
+    lock.sequence.value += 1  # the writer starts its next row ...
+    np.frombuffer(lock.buffer, dtype=lock.dtype)[0]["a"] = 2.0  # ... and stops half way
+    assert tuple(lock.read()) == (1.0, 1.0)  # the last consistent row, not (2.0, 1.0)
+    assert fresh.read() is None  # a reader that never saw a whole row gets none
+    np.frombuffer(lock.buffer, dtype=lock.dtype)[0]["b"] = 2.0
+    lock.sequence.value += 1  # done
+    assert tuple(lock.read()) == (2.0, 2.0) == tuple(fresh.read())
+
+
+def _write_pairs(lock: Seqlock, n: int) -> None:
+    for k in range(1, n + 1):
+        lock.write((float(k), float(k)))
+
+
+def test_a_reader_in_another_process_sees_only_whole_rows():
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    lock = Seqlock(np.dtype([("a", "<f8"), ("b", "<f8")]), ctx)
+    writer = ctx.Process(target=_write_pairs, args=(lock, 300_000), daemon=True)
+    writer.start()
+    seen = 0
+    while writer.is_alive() or seen == 0:
+        row = lock.read()
+        if row is not None:
+            assert row["a"] == row["b"]
+            seen += 1
+    writer.join(10)
+    assert seen > 100 and tuple(lock.read()) == (300_000.0, 300_000.0)
+
+
+def test_a_run_puts_the_process_wide_settings_back():
+    """The switch interval and gc.freeze() are process-wide: a finished run restores both."""
+    import gc
+
+    scene = load_scene(WALL)
+    before = sys.getswitchinterval()
+    assert gc.get_freeze_count() == 0
+    loop, _ = sim_loop(scene, scene.start)
+    loop.realtime = True  # the real wait, section and all
+    loop.run(0.05)
+    assert sys.getswitchinterval() == before
+    assert gc.get_freeze_count() == 0
+
+
+def test_a_serial_port_that_fails_is_a_lost_link_not_silence():
+    """Unplugging the device (its side of a pty closes) ends the link with the reason."""
+    scene = load_scene(WALL)
+    master, path = open_pty()
+    transport = SerialTransport.connect(parse_device_uri(f"serial://{path}"))
+    link = LinkDevice(transport, f"serial://{path}", scene.geometry, scene.hardware, scene.limits)
+    os.close(master)
+    deadline = time.monotonic() + 2.0
+    while link.status.link_ok and time.monotonic() < deadline:
+        link.read()
+        link.command((0.22, 0.22, 0.22))
+        time.sleep(0.005)
+    assert not link.status.link_ok
+    assert "serial I/O failed" in link.status.message and path in link.status.message
+    transport.close()
+
+
+def test_the_cli_maps_only_its_own_errors_to_exit_2(monkeypatch):
+    """Bad input (a TchiError) is one line and exit 2; a bug keeps its traceback."""
+    from tchi_web import cli
+
+    assert cli.main(["solve", "--lengths", "0.4", "0.6", "9"]) == 2  # unreachable: bad input
+
+    def bug(args):
+        raise ValueError("a bug, not bad input")
+
+    parser = cli.build_parser()
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    parser._subparsers._group_actions[0].choices["solve"].set_defaults(run=bug)
+    with pytest.raises(ValueError, match="a bug"):
+        cli.main(["solve", "--lengths", "0.4", "0.6", "1.0"])

@@ -24,8 +24,9 @@ PAPER = Geometry(0.8, 0.9)
 def test_paper_hardware_figures():
     hw = HardwareSpec()
     assert hw.counts_per_turn == 2000
-    assert hw.metres_per_count == pytest.approx(2 * math.pi * 0.010 / (2000 * 5.9))
-    assert hw.t_max == pytest.approx(0.0282 * 5.9 / 0.010)  # 16.6 N
+    # The README's figures, from the paper's motor, encoder and gear with a 10 mm pulley.
+    assert hw.metres_per_count == pytest.approx(5.32e-6, abs=0.005e-6)
+    assert hw.t_max == pytest.approx(16.638, abs=5e-4)
     assert hw.limits == TensionLimits(0.22, hw.t_max)
     assert HardwareSpec(pulley_radius_m=0.02).t_max == pytest.approx(hw.t_max / 2)
 

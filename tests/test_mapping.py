@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
-from scipy.optimize import lsq_linear
+from scipy.optimize import linprog, lsq_linear
+from scipy.spatial import ConvexHull
 
 from tchi_web import (
     FORCE_LIMIT_N,
@@ -121,8 +122,8 @@ def test_feasible_force_passes_unchanged():
 def test_clamp_clips_the_exact_tensions():
     f = (-0.5, -1.0, -0.5)  # the paper's Example 2
     mapped = map_force(PAPER, POSE, f, LIMITS, "clamp")
-    expected = np.clip(cable_tensions(PAPER, POSE, f), LIMITS.t_min, LIMITS.t_max)
-    np.testing.assert_allclose(mapped.tensions, expected)
+    # The paper prints T = (1.206, -0.187, 0.938) N: cable 2 is raised to t_min = 0.22 N.
+    np.testing.assert_allclose(mapped.tensions, (1.206, 0.22, 0.938), atol=5e-4)
     assert mapped.saturated == (2,)
 
 
@@ -191,40 +192,29 @@ def test_force_set_vertices_bias_and_margin():
     assert 20 < sum(feasible) < 280
 
 
-def test_margin_is_the_distance_to_the_boundary_inside():
+def hull_of(fs):
+    """An independent description of the force set: scipy's convex hull of its 8 vertices."""
+    return ConvexHull(fs.vertices)
+
+
+def test_margin_is_the_signed_distance_to_the_hull_facets():
     fs = available_force_set(PAPER, POSE, LIMITS)
+    hull = hull_of(fs)
     rng = np.random.default_rng(11)
-    inside = fs.centre + rng.normal(scale=1.0, size=(50, 3))
-    for f, m in zip(inside, fs.margin(inside), strict=True):
-        if m <= 0:
-            continue
-        # Walking m along every unit direction stays in the set; the nearest facet is at m.
-        dirs = rng.normal(size=(200, 3))
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        assert np.all(fs.margin(f + 0.999 * m * dirs) >= -1e-9)
-        t = np.linalg.solve(fs.jacobian, f)
-        slack = np.minimum(t - LIMITS.t_min, LIMITS.t_max - t) * fs.facet_scale
-        i = int(np.argmin(slack))
-        side = 1.0 if t[i] - LIMITS.t_min < LIMITS.t_max - t[i] else -1.0
-        towards = -side * fs.facet_normals[i] * np.sign(fs.facet_normals[i] @ fs.jacobian[:, i])
-        assert fs.margin(f + 1.001 * m * towards) < 0
+    forces = fs.centre + rng.normal(scale=4.0, size=(400, 3))  # inside and outside
+    # Each hull facet's plane: n·f + d <= 0 inside, |n| = 1; the margin is the least slack.
+    expected = -np.max(forces @ hull.equations[:, :3].T + hull.equations[:, 3], axis=1)
+    np.testing.assert_allclose(fs.margin(forces), expected, atol=1e-9)
+    assert (expected > 0).any() and (expected < 0).any()
 
 
 def test_inscribed_ball_is_the_largest():
+    """Against the Chebyshev centre of the hull: max r with n·c + r <= -d on every facet."""
     fs = available_force_set(PAPER, POSE, LIMITS)
-    rng = np.random.default_rng(2)
-    dirs = rng.normal(size=(2000, 3))
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    assert np.all(fs.margin(fs.centre + 0.999 * fs.inscribed_radius * dirs) >= 0)
-    i = int(np.argmin(fs.facet_scale))
-    assert fs.margin(fs.centre + 1.01 * fs.inscribed_radius * fs.facet_normals[i]) < 0
-    expected = (
-        0.5
-        * (LIMITS.t_max - LIMITS.t_min)
-        * abs(np.linalg.det(fs.jacobian))
-        / max(
-            np.linalg.norm(np.cross(fs.jacobian[:, j], fs.jacobian[:, k]))
-            for j, k in ((1, 2), (2, 0), (0, 1))
-        )
-    )
-    assert fs.inscribed_radius == pytest.approx(expected)
+    eq = hull_of(fs).equations
+    a_ub = np.column_stack([eq[:, :3], np.ones(len(eq))])
+    res = linprog([0, 0, 0, -1], A_ub=a_ub, b_ub=-eq[:, 3], bounds=[(None, None)] * 4)
+    assert res.status == 0
+    assert fs.inscribed_radius == pytest.approx(res.x[3], rel=1e-9)
+    # The set's centre is one of the (many) centres of a largest ball.
+    assert np.min(-(eq[:, :3] @ fs.centre + eq[:, 3])) == pytest.approx(res.x[3], rel=1e-9)

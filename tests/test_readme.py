@@ -1,16 +1,23 @@
-"""The README's Python snippets run, and its first command is what the tests check."""
+"""The README's Python snippets print what the README says they print, and its first commands
+are what CI runs."""
 
+import doctest
 import re
 
 from conftest import ROOT
 
 
-def test_readme_python_blocks_run():
+def test_readme_python_blocks_print_what_they_show():
+    """Every ```python block is a doctest: each result the README prints is compared."""
     text = (ROOT / "README.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
     assert blocks
-    for block in blocks:
-        exec(compile(block, "README.md", "exec"), {})
+    parser, runner = doctest.DocTestParser(), doctest.DocTestRunner(optionflags=doctest.ELLIPSIS)
+    for k, block in enumerate(blocks):
+        test = parser.get_doctest(block, {}, f"README.md block {k + 1}", "README.md", 0)
+        assert test.examples, f"README.md block {k + 1} has no >>> examples"
+        result = runner.run(test)
+        assert result.failed == 0, f"README.md block {k + 1}: {result.failed} results differ"
 
 
 def test_readme_starts_with_two_commands():

@@ -288,10 +288,12 @@ def test_proxy_matches_exact_closest_points(back_scene):
         for d in [*np.linspace(0.02, -0.003, 30), *[-0.003] * 5]:  # press, then dwell
             c = renderer.step(tuple(v + d * n))
         points.append((np.array(c.proxy), v - 0.003 * n))
-    closest, distance, _ = trimesh.proximity.closest_point(skin, np.array([p for _, p in points]))
-    for (proxy, x), exact, dist in zip(points, closest, distance, strict=True):
-        # The distance is exact; in a valley two points can be equally near, so the point
-        # itself may be the other one.
+    _, distance, _ = trimesh.proximity.closest_point(skin, np.array([p for _, p in points]))
+    _, on_skin, _ = trimesh.proximity.closest_point(skin, np.array([q for q, _ in points]))
+    for (proxy, x), dist, off in zip(points, distance, on_skin, strict=True):
+        # Within the 0.1 mm the docstring states: the proxy lies on the skin and is as near the
+        # finger as the exact closest point (in a valley two points can be equally near, so
+        # it may be the other one).
         assert abs(np.linalg.norm(proxy - x) - dist) < 1e-4
-        assert np.linalg.norm(proxy - exact) < 2e-3
+        assert off < 1e-4
     assert math.isfinite(distance.max())

@@ -325,7 +325,8 @@ class ForcePanel(Panel):
     def sync(self) -> None:
         app = self.app
         self.source.value = app.force_source
-        self.typed.value = tuple(float(f) for f in app.typed_force)
+        t = app.typed_force
+        self.typed.value = (float(t[0]), float(t[1]), float(t[2]))
         self.strategy.value = app.scene.strategy
         self.force_set.value = app.show_force_set
 

@@ -34,6 +34,7 @@ from tchi_web.core import (
     Strategy,
     TchiError,
     TensionLimits,
+    VecLike,
     available_force_set,
     check_force,
     evaluate_workspace,
@@ -188,11 +189,11 @@ class TchiApp:
             self.scene.hardware, self.scene.limits = hw, limits
             self.loop.send(SetLimits(limits, hw))
 
-    def set_fingertip(self, position: Sequence[float]) -> None:
+    def set_fingertip(self, position: VecLike) -> None:
         """Where the simulated user's hand takes the finger, m."""
         self.loop.set_target(position)
         if self.view.target is not None:
-            self.view.target.position = tuple(float(c) for c in position)
+            self.view.target.position = (float(position[0]), float(position[1]), float(position[2]))
 
     def resume_script(self) -> None:
         """Give the simulated hand back to its script after a drag."""
@@ -202,7 +203,7 @@ class TchiApp:
         self,
         *,
         source: Literal["contact", "typed"],
-        typed: Sequence[float],
+        typed: VecLike,
         strategy: Strategy,
         show_force_set: bool,
         notify: viser.ClientHandle | None = None,

@@ -249,7 +249,7 @@ class SceneView:
         visible = check is not None and bool(np.any(d.desired)) and np.isfinite(check.L)
         if self.projection_line.visible != visible:
             self.projection_line.visible = self.projection_point.visible = visible
-        if visible:
+        if visible and check is not None:
             end = check.projection_point
             colour = GREEN if check.projection_feasible else RED
             self.projection_line.points = np.array([[p, end]])

@@ -201,7 +201,8 @@ def map_force(
     d = vec3("desired force", desired)
     frame = pose_frame(geometry, x, y, z)
     norm = math.hypot(*d)
-    f = d if norm <= FORCE_LIMIT_N else tuple(c * (FORCE_LIMIT_N / norm) for c in d)
+    shrink = 1.0 if norm <= FORCE_LIMIT_N else FORCE_LIMIT_N / norm
+    f = (d[0] * shrink, d[1] * shrink, d[2] * shrink)
     t0 = tensions_closed_form(geometry, x, y, z, frame[0], frame[1], frame[2], *f)
     lo, hi = limits.t_min, limits.t_max
     feasible = lo <= t0[0] <= hi and lo <= t0[1] <= hi and lo <= t0[2] <= hi

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -40,6 +41,11 @@ __all__ = [
     "statics_jacobian",
     "velocity_jacobian",
 ]
+
+Vec3 = tuple[float, float, float]
+"""A point or vector as three floats (the servo-rate functions work on these)."""
+VecLike = Sequence[float] | np.ndarray
+"""Anything that gives three numbers: a tuple, a list or a (3,) array."""
 
 SINGULAR_TOLERANCE_M = 1e-6
 """|y| below this (m) counts as the base plane y = 0, where A is singular (eq. 10)."""
@@ -172,16 +178,16 @@ def pose_frame(geometry: Geometry, x: float, y: float, z: float) -> tuple[float,
 
 def tensions_closed_form(
     geometry: Geometry,
-    x: float,
-    y: float,
-    z: float,
-    L1: float,
-    L2: float,
-    L3: float,
-    fx: float,
-    fy: float,
-    fz: float,
-) -> tuple[float, float, float]:
+    x: Any,
+    y: Any,
+    z: Any,
+    L1: Any,
+    L2: Any,
+    L3: Any,
+    fx: Any,
+    fy: Any,
+    fz: Any,
+) -> tuple[Any, Any, Any]:
     """Eq. (13): T = A^-1 F written out with eq. (12), N.
 
     The one implementation of eq. (13): on floats for the servo loop, or on numpy arrays of

@@ -110,7 +110,7 @@ def evaluate_workspace(
     det = np.where(ok, -lx * lz * ys / np.prod(Ls, axis=1), 0.0)  # eq. (10)
     # |u_j x u_k| = sqrt(1 - g_jk^2): the facets of the available force set.
     sines = np.sqrt(np.maximum(1.0 - np.stack([g23, g13, g12], axis=1) ** 2, 1e-300))
-    radius = inscribed_radius(np.abs(det), sines, limits)
+    radius = np.asarray(inscribed_radius(np.abs(det), sines, limits))
     condition = np.where(ok, _condition(g12, g13, g23, np.abs(det)), np.inf)
     return WorkspaceMap(
         points=p,

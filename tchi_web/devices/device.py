@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +28,7 @@ from tchi_web.core import (
     Geometry,
     HardwareSpec,
     TensionLimits,
+    VecLike,
     available_force_set,
     inverse_kinematics,
 )
@@ -174,7 +175,7 @@ class HapticDevice(ABC):
         """The newest sample (None before the first)."""
 
     @abstractmethod
-    def command(self, tensions: Sequence[float]) -> None:
+    def command(self, tensions: VecLike) -> None:
         """Command three cable tensions, N (the caller keeps them inside the limits)."""
 
     @property
@@ -185,7 +186,7 @@ class HapticDevice(ABC):
     def advance(self, dt: float) -> None:  # noqa: B027 - only simulated devices have time
         """Let a simulated device's world move on by dt, s (no-op for real devices)."""
 
-    def set_target(self, position: Sequence[float] | None) -> None:  # noqa: B027
+    def set_target(self, position: VecLike | None) -> None:  # noqa: B027
         """Where a simulated user's finger wants to be, m, or None to give it back to its
         script (no-op for real devices)."""
 
@@ -193,7 +194,7 @@ class HapticDevice(ABC):
         """The base lengths the model uses (a simulated device's mechanism follows)."""
         self.geometry = geometry
 
-    def place_finger(self, position: Sequence[float]) -> None:  # noqa: B027
+    def place_finger(self, position: VecLike) -> None:  # noqa: B027
         """Put a simulated finger at ``position`` (m), at rest (no-op for real devices)."""
 
 
@@ -202,10 +203,10 @@ class HapticDevice(ABC):
 
 def scripted_target(
     script: str,
-    start: Sequence[float],
+    start: VecLike,
     *,
     speed: float = 0.05,
-    trajectory=None,
+    trajectory: tuple[np.ndarray, np.ndarray] | None = None,
     repeat: bool = False,
 ) -> Callable[[float], Vec]:
     """A target motion for the simulated finger: t (s) -> position (m).
@@ -215,7 +216,7 @@ def scripted_target(
     (t, positions) arrays, holding the last point, or starting again from the first when
     ``repeat`` (for a closed path, such as the palpation session).
     """
-    s0 = tuple(float(c) for c in start)
+    s0: Vec = (float(start[0]), float(start[1]), float(start[2]))
     if script == "hold":
         return lambda t: s0
     if script == "push":
@@ -228,14 +229,15 @@ def scripted_target(
             )
 
         return push
-    if script == "trajectory":
+    if script == "trajectory" and trajectory is not None:
         times, points = trajectory
         duration = float(times[-1] - times[0])
 
         def follow(t: float) -> Vec:
             if repeat and duration > 0.0:
                 t = times[0] + (t - times[0]) % duration
-            return tuple(float(np.interp(t, times, points[:, k])) for k in range(3))  # type: ignore[return-value]
+            x, y, z = (float(np.interp(t, times, points[:, k])) for k in range(3))
+            return x, y, z
 
         return follow
     raise DeviceError(f"unknown script {script!r}: use hold, push or palpate")
@@ -259,7 +261,7 @@ class FingerPhysics:
         geometry: Geometry,
         hardware: HardwareSpec,
         limits: TensionLimits,
-        start: Sequence[float],
+        start: VecLike,
         target: Callable[[float], Vec],
         *,
         finger_mass: float = 0.15,
@@ -280,7 +282,7 @@ class FingerPhysics:
         self.home = np.asarray(hardware.home_lengths_m)
         self._held: Vec | None = None
 
-    def set_tensions(self, tensions: Sequence[float]) -> bool:
+    def set_tensions(self, tensions: VecLike) -> bool:
         """Apply commanded tensions, clamped to the mechanism's limits; True if clamped."""
         t = np.asarray(tensions, dtype=float)
         if t.shape != (3,) or not np.all(np.isfinite(t)):
@@ -290,9 +292,13 @@ class FingerPhysics:
         self.applied = clamped
         return bool(np.any(clamped != t))
 
-    def hold_target(self, position: Sequence[float] | None) -> None:
+    def hold_target(self, position: VecLike | None) -> None:
         """Override the scripted target with a fixed point (a drag), or None to release."""
-        self._held = None if position is None else tuple(float(c) for c in position)
+        self._held = (
+            None
+            if position is None
+            else (float(position[0]), float(position[1]), float(position[2]))
+        )
 
     def step(self, dt: float) -> None:
         """Integrate the finger for dt seconds (semi-implicit Euler in substeps, on floats)."""
@@ -367,7 +373,7 @@ class SimulatedDevice(HapticDevice):
             command_age_s=p.t - self._last_command,
         )
 
-    def command(self, tensions: Sequence[float]) -> None:
+    def command(self, tensions: VecLike) -> None:
         self.physics.set_tensions(tensions)
         self._last_command = self.physics.t
 
@@ -378,13 +384,13 @@ class SimulatedDevice(HapticDevice):
     def advance(self, dt: float) -> None:
         self.physics.step(dt)
 
-    def set_target(self, position: Sequence[float] | None) -> None:
+    def set_target(self, position: VecLike | None) -> None:
         self.physics.hold_target(position)
 
     def set_geometry(self, geometry: Geometry) -> None:
         self.geometry = self.physics.geometry = geometry
 
-    def place_finger(self, position: Sequence[float]) -> None:
+    def place_finger(self, position: VecLike) -> None:
         self.physics.x = np.array([float(c) for c in position[:3]])
         self.physics.v[:] = 0.0
 

@@ -21,10 +21,9 @@ import socket
 import threading
 import time
 import tty
-from collections.abc import Sequence
 from typing import Any
 
-from tchi_web.core import Geometry, HardwareSpec, TensionLimits
+from tchi_web.core import Geometry, HardwareSpec, TensionLimits, VecLike
 from tchi_web.devices.device import (
     DeviceSample,
     DeviceStatus,
@@ -330,7 +329,7 @@ class LinkDevice(HapticDevice):
             )
         return self._latest
 
-    def command(self, tensions: Sequence[float]) -> None:
+    def command(self, tensions: VecLike) -> None:
         values = (float(tensions[0]), float(tensions[1]), float(tensions[2]))
         self._send(MessageType.COMMAND, Command(values).pack())
 
@@ -424,7 +423,7 @@ class DeviceEmulator:
         self.seq += 1
         data = encode(MessageType.SAMPLE, self.seq, _now_us(), sample.pack())
         self.transport.send(data)
-        if self._monitor_sock is not None:
+        if self._monitor_sock is not None and self.monitor is not None:
             with contextlib.suppress(OSError):
                 self._monitor_sock.sendto(data, self.monitor)
 

@@ -2,17 +2,19 @@
 
 A thread shares Python's GIL with everything else in its process; a web server encoding scene
 updates for many browsers then delays the haptic loop by milliseconds. `LoopProcess` runs the
-device and `ServoLoop` in a spawned child process. The child publishes every tick into shared
-memory: one row of `STATE_DTYPE` (the recording's `COLUMNS` plus the loop's own figures) behind
-a `Seqlock`, and the tick start times in a `PeriodRing`. The parent sends typed commands
-(`SetTarget`, `SetLimits`, ...) through a queue the child polls every `COMMAND_POLL_TICKS`
-ticks. `LoopProcess` offers the parts of `ServoLoop` the app uses: ``state``, ``stats``,
-``target``, ``period``, ``recent_periods``, ``set_target``, ``release_hand``, ``send``,
-``start`` and ``stop``.
+device and `ServoLoop` in a spawned child process, which first imports the modules that
+registered device schemes or object types in the parent (extensions). The child publishes
+every tick into shared memory: one row of `STATE_DTYPE` (the recording's `COLUMNS` plus the
+loop's own figures) behind a `Seqlock`, and the tick start times in a `PeriodRing`. The parent
+sends typed commands (`SetTarget`, `SetLimits`, ...) through a queue the child polls every
+`COMMAND_POLL_TICKS` ticks. `LoopProcess` offers the parts of `ServoLoop` the app uses:
+``state``, ``stats``, ``target``, ``period``, ``recent_periods``, ``set_target``,
+``release_hand``, ``send``, ``start`` and ``stop``.
 """
 
 from __future__ import annotations
 
+import importlib
 import multiprocessing as mp
 import queue
 import time
@@ -25,11 +27,13 @@ from typing import Any
 
 import numpy as np
 
-from tchi_web.core import Geometry, HardwareSpec, Strategy, TensionLimits
+from tchi_web.core import Geometry, HardwareSpec, Strategy, TensionLimits, VecLike
 from tchi_web.devices.realtime import RING_TICKS, PeriodRing, priority_granted
 from tchi_web.devices.recording import COLUMNS, LAYERS, MODES, Mode, TickState, tick_values
 from tchi_web.devices.registry import DeviceError, open_device, parse_device_uri
+from tchi_web.devices.registry import extension_modules as device_extensions
 from tchi_web.devices.servo import LoopStats, ServoLoop
+from tchi_web.haptics.objects import extension_modules as object_extensions
 from tchi_web.haptics.scene import HapticStep
 
 __all__ = [
@@ -203,6 +207,7 @@ class PlaceFinger(LoopCommand):
 
 
 def _child(
+    modules: list[str],
     scene_path: str,
     uri: str,
     mode: Mode,
@@ -215,6 +220,8 @@ def _child(
     from tchi_web.haptics.scene import load_scene
 
     try:
+        for module in modules:  # extensions registered in the parent: register them here too
+            importlib.import_module(module)
         scene = load_scene(scene_path)
         device = open_device(uri, scene, rate_hz=rate_hz)
         device.open()  # fail here, before "ready", if the device does not answer
@@ -275,7 +282,7 @@ class LoopProcess:
         *,
         mode: Mode = "force",
         rate_hz: float = 1000.0,
-        start: Sequence[float] = (0.0, 0.3, 0.0),
+        start: VecLike = (0.0, 0.3, 0.0),
         objects: Sequence[str] = (),
     ):
         parse_device_uri(device)  # a bad URI is an error now, not in the child
@@ -293,6 +300,7 @@ class LoopProcess:
             name="tchi-servo",
             daemon=True,
             args=(
+                sorted({*device_extensions(), *object_extensions()}),
                 str(scene_path),
                 device,
                 mode,
@@ -329,7 +337,7 @@ class LoopProcess:
         """Queue a command for the loop (applied within `COMMAND_POLL_TICKS` ticks)."""
         self._commands.put(command)
 
-    def set_target(self, position: Sequence[float]) -> None:
+    def set_target(self, position: VecLike) -> None:
         self.target = (float(position[0]), float(position[1]), float(position[2]))
         self.send(SetTarget(self.target))
 

@@ -26,7 +26,14 @@ from typing import Literal
 
 import numpy as np
 
-from tchi_web.core import Geometry, HardwareSpec, TchiError, TensionLimits, inverse_kinematics
+from tchi_web.core import (
+    Geometry,
+    HardwareSpec,
+    TchiError,
+    TensionLimits,
+    VecLike,
+    inverse_kinematics,
+)
 from tchi_web.devices.device import DeviceSample, DeviceStatus, HapticDevice, Vec, tchi_specs
 from tchi_web.devices.protocol import Fault, Status
 from tchi_web.devices.registry import DeviceURI, register_device
@@ -286,7 +293,7 @@ class ReplayDevice(HapticDevice):
         self.elapsed = 0.0
         self._status = DeviceStatus()
         self._seq = 0
-        self.applied: Vec = (limits.t_min,) * 3
+        self.applied: Vec = (limits.t_min, limits.t_min, limits.t_min)
 
     @property
     def duration_s(self) -> float:
@@ -316,7 +323,7 @@ class ReplayDevice(HapticDevice):
             faults=Fault.NONE,
         )
 
-    def command(self, tensions: Sequence[float]) -> None:
+    def command(self, tensions: VecLike) -> None:
         self.applied = (float(tensions[0]), float(tensions[1]), float(tensions[2]))
 
     @property

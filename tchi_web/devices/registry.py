@@ -34,6 +34,7 @@ __all__ = [
     "DeviceURI",
     "Transport",
     "TransportClass",
+    "extension_modules",
     "listen_transport",
     "open_device",
     "parse_device_uri",
@@ -142,9 +143,16 @@ class _Scheme:
     needs_address: bool
     check: Callable[[DeviceURI], object] | None = None
     transport: TransportClass | None = None
+    module: str = ""
 
 
 _SCHEMES: dict[str, _Scheme] = {}
+
+
+def extension_modules() -> list[str]:
+    """The modules outside tchi-web that registered a scheme (a servo process imports them)."""
+    modules = {s.module for s in _SCHEMES.values()}
+    return sorted(m for m in modules if m.split(".")[0] != "tchi_web")
 
 
 def schemes() -> dict[str, str]:
@@ -177,7 +185,17 @@ def register_device(
     """
 
     def add(opener: DeviceOpener) -> DeviceOpener:
-        _add(_Scheme(scheme, example, tuple(options), opener, needs_address, check))
+        _add(
+            _Scheme(
+                scheme,
+                example,
+                tuple(options),
+                opener,
+                needs_address,
+                check,
+                module=opener.__module__,
+            )
+        )
         return opener
 
     return add
@@ -211,7 +229,18 @@ def register_transport(
                 rate_hz=rate_hz,
             )
 
-        _add(_Scheme(scheme, example, tuple(options), open_link, True, check, transport))
+        _add(
+            _Scheme(
+                scheme,
+                example,
+                tuple(options),
+                open_link,
+                True,
+                check,
+                transport,
+                module=cls.__module__,
+            )
+        )
         return cls
 
     return add

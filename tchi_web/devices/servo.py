@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -31,6 +31,7 @@ from tchi_web.core import (
     Strategy,
     TensionLimits,
     UnreachableError,
+    VecLike,
     forward_kinematics,
     map_force,
 )
@@ -48,7 +49,7 @@ from tchi_web.haptics.scene import HapticPipeline, HapticStep, Scene
 
 __all__ = ["LoopStats", "ServoLoop"]
 
-STAGES = ("read", "kinematics", "contact", "map", "command", "record")
+STAGES: tuple[str, ...] = ("read", "kinematics", "contact", "map", "command", "record")
 RATE_RANGE_HZ = (10.0, 20000.0)
 """Loop rates the loop accepts, Hz."""
 STALE_AFTER_S = 0.003
@@ -123,7 +124,7 @@ class ServoLoop:
         *,
         mode: Mode = "force",
         rate_hz: float = 1000.0,
-        target: Sequence[float] | None = None,
+        target: VecLike | None = None,
         guide_stiffness: float = 150.0,
         guide_damping: float = 4.0,
         ramp_s: float = RAMP_S,
@@ -138,7 +139,8 @@ class ServoLoop:
         low, high = RATE_RANGE_HZ
         if not (math.isfinite(rate_hz) and low <= rate_hz <= high):
             raise ParameterError(f"rate_hz must be between {low:g} and {high:g}, got {rate_hz}")
-        self.device, self.scene, self.mode = device, scene, mode
+        self.device, self.scene = device, scene
+        self.mode: Mode = mode
         self.period = 1.0 / rate_hz
         self.pipeline = HapticPipeline(scene)
         start = scene.start if target is None else target
@@ -166,7 +168,7 @@ class ServoLoop:
         return (t_min, t_min, t_min)
 
     # -------------------------------------------------------------- control
-    def set_target(self, position: Sequence[float]) -> None:
+    def set_target(self, position: VecLike) -> None:
         """Move the position-control target (and a simulated user's hand), m."""
         self.target = (float(position[0]), float(position[1]), float(position[2]))
         self.device.set_target(self.target)
@@ -188,7 +190,7 @@ class ServoLoop:
         """How an infeasible force is mapped (see `map_force`)."""
         self.scene.strategy = strategy
 
-    def place_finger(self, position: Sequence[float]) -> None:
+    def place_finger(self, position: VecLike) -> None:
         """Put a simulated finger at ``position`` (m), at rest (no-op for real devices)."""
         self.device.place_finger(position)
 

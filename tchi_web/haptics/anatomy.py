@@ -3,7 +3,8 @@
 The back is a smooth skin surface over the thoracic and lumbar region with paraspinal muscle
 bulges either side of the spinous groove, scapulae, thoracic kyphosis and lumbar lordosis; the
 spine has C7, T1-T12 and L1-L5, each with a body, a lamina, two transverse processes and a
-spinous process whose tip lies 5-15 mm under the skin. C7 to L5 is 0.46 m by default.
+spinous process whose tip lies 6.6-8.7 mm under the skin (the default parameters). C7 to L5
+is 0.46 m by default.
 
 Body frame: ``s`` runs down the spine from C7 (s = 0) to L5, ``w`` across (w > 0 is the
 patient's left), and depth points into the body. In the device frame the depth axis is +y, so
@@ -249,6 +250,7 @@ def generate_back(parameters: BackParameters | None = None) -> Anatomy:
         meshes, _ = _vertebra(p, frame, levels[k], k, depth, skin_d)
         parts.extend(meshes)
     spine = trimesh.util.concatenate(parts)
+    assert isinstance(spine, trimesh.Trimesh)
 
     # Landmarks from the mesh itself: the most superficial vertex of each spinous process.
     process_meshes = parts[0::5]
@@ -336,11 +338,17 @@ def write_back(anatomy: Anatomy, out: Path = ASSETS) -> None:
     (out / "back.json").write_text(json.dumps(meta, indent=1) + "\n")
 
 
+def _load_ply(path: Path) -> trimesh.Trimesh:
+    mesh = trimesh.load(path, process=False)
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise TypeError(f"{path}: the bundled asset is not a single triangle mesh")
+    return mesh
+
+
 def load_back(directory: Path = ASSETS) -> Anatomy:
     """Load the committed anatomy from ``directory`` (no generation step)."""
     meta = json.loads((directory / "back.json").read_text())
-    skin = trimesh.load(directory / "back_skin.ply", process=False)
-    spine = trimesh.load(directory / "spine.ply", process=False)
+    skin, spine = (_load_ply(directory / name) for name in ("back_skin.ply", "spine.ply"))
     tissue = np.load(directory / "back_tissue.npy").astype(np.float64)
     return Anatomy(
         skin, spine, tissue, meta["landmarks"], meta["sites"], BackParameters(**meta["parameters"])

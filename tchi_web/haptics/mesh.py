@@ -180,7 +180,7 @@ class MeshIndex:
         self.vertex_faces: list[list[int]] = [part.tolist() for part in splits]
 
     def exit_edge(
-        self, face: int, a: tuple[float, ...], b: tuple[float, ...]
+        self, face: int, a: tuple[float, float, float], b: tuple[float, float, float]
     ) -> tuple[float, int] | None:
         """Where the segment a -> b (in ``face``'s plane, a inside) leaves the triangle.
 
@@ -198,17 +198,19 @@ class MeshIndex:
                     best = (lam, k)
         return best
 
-    def closest_in_fan(self, vertex: int, x: tuple[float, float, float]):
+    def closest_in_fan(
+        self, vertex: int, x: tuple[float, float, float]
+    ) -> tuple[tuple[float, float, float], int]:
         """Nearest point to x (m) on the faces around ``vertex``: ``(point, face)``."""
-        best, best_d2 = None, math.inf
+        best, best_face, best_d2 = x, -1, math.inf
         vl = self.vertices
         for face in self.vertex_faces[vertex]:
             a, b, c = (vl[i] for i in self._face_list[face])
             q = _closest_on_triangle(np.asarray(x), a, b, c)
             d2 = float(np.dot(q - x, q - x))
             if d2 < best_d2:
-                best, best_d2 = (tuple(q.tolist()), face), d2
-        return best
+                best, best_face, best_d2 = (float(q[0]), float(q[1]), float(q[2])), face, d2
+        return best, best_face
 
     def nearest_vertex(self, face: int, q: tuple[float, float, float]) -> int:
         """The vertex of ``face`` nearest q."""

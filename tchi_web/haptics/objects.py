@@ -19,12 +19,12 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Literal, Protocol
+from typing import Any, ClassVar, Literal, Protocol, TypeVar
 
 import numpy as np
 import trimesh
 
-from tchi_web.core import Geometry, TchiError
+from tchi_web.core import Geometry, TchiError, VecLike
 from tchi_web.haptics.anatomy import ASSETS, Anatomy, load_back
 from tchi_web.haptics.mesh import MeshError, MeshIndex, load_mesh
 from tchi_web.haptics.render import (
@@ -51,6 +51,7 @@ __all__ = [
     "SceneError",
     "SceneObject",
     "SceneTable",
+    "extension_modules",
     "register_object",
 ]
 
@@ -109,19 +110,19 @@ class SceneTable:
             self.fail(key, f"must be <= {high}, got {value}")
         return value
 
-    def vector(self, key: str, default: Any = None, *, unit: bool = False) -> tuple[float, ...]:
+    def vector(self, key: str, default: Any = None, *, unit: bool = False) -> Vec:
         value = self._get(key, default)
         ok = isinstance(value, list | tuple) and len(value) == 3
         if not ok or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value):
             self.fail(key, f"must be 3 numbers, got {value!r}")
-        v = tuple(float(c) for c in value)
+        v = (float(value[0]), float(value[1]), float(value[2]))
         if not all(math.isfinite(c) for c in v):
             self.fail(key, f"must be finite, got {list(v)}")
         if unit:
             norm = math.sqrt(sum(c * c for c in v))
             if norm == 0:
                 self.fail(key, "must not be the zero vector")
-            v = tuple(c / norm for c in v)
+            v = (v[0] / norm, v[1] / norm, v[2] / norm)
         return v
 
     def text(self, key: str, default: Any = None, choices: Sequence[str] | None = None) -> str:
@@ -204,7 +205,7 @@ def parse_friction(table: SceneTable, default: Friction) -> Friction:
 class Renderer(Protocol):
     """A haptic renderer: ``reset`` at the start of a session, ``step`` every servo tick."""
 
-    def reset(self, x: Sequence[float]) -> None: ...
+    def reset(self, x: VecLike) -> None: ...
 
     def step(self, x: Vec, v: Vec = (0.0, 0.0, 0.0)) -> Contact: ...
 
@@ -279,10 +280,17 @@ class SceneObject(ABC):
 
 
 OBJECT_TYPES: dict[str, type[SceneObject]] = {}
+_T = TypeVar("_T", bound=SceneObject)
 """Registered object types by their ``type`` key."""
 
 
-def register_object(cls: type[SceneObject]) -> type[SceneObject]:
+def extension_modules() -> list[str]:
+    """The modules outside tchi-web that registered an object type (a servo process imports
+    them before it loads a scene)."""
+    return sorted({c.__module__ for c in OBJECT_TYPES.values()} - {__name__})
+
+
+def register_object(cls: type[_T]) -> type[_T]:
     """Class decorator: make ``cls`` the object type for scene tables with ``type = cls.type``."""
     if cls.type in OBJECT_TYPES and OBJECT_TYPES[cls.type] is not cls:
         raise SceneError(f"object type {cls.type!r} is registered twice")

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tchi_web.core.errors import ParameterError
+from tchi_web.core import ParameterError, VecLike
 from tchi_web.haptics.mesh import MeshIndex
 
 __all__ = [
@@ -42,6 +42,10 @@ __all__ = [
 
 Vec = tuple[float, float, float]
 _EPS = 1e-12
+MAX_CONSTRAINT_STEPS = 24
+"""Casts, slides and edge walks one proxy update may take; a tick at palpation speed needs 1-3,
+a fast slide over a fine mesh a dozen. When it runs out the proxy stays where it got to (still
+outside every face) and goes on the next tick."""
 _LIFT = 1e-7
 """The proxy is kept this far (m) outside its faces, so a path never starts on a vertex."""
 
@@ -183,7 +187,7 @@ class Region:
         if not (math.isfinite(self.factor) and self.factor > 0):
             raise ParameterError(f"region factor must be > 0, got {self.factor}")
 
-    def weight(self, q: Sequence[float]) -> float:
+    def weight(self, q: VecLike) -> float:
         """1 at the centre, 0 beyond the radius."""
         c = self.centre
         d = math.sqrt((q[0] - c[0]) ** 2 + (q[1] - c[1]) ** 2 + (q[2] - c[2]) ** 2) / self.radius
@@ -247,12 +251,19 @@ def _project_half_spaces(x: Vec, planes: list[tuple[Vec, float]]) -> Vec:
     return best
 
 
+def _project_plane(x: Vec, plane: tuple[Vec, float]) -> Vec:
+    """Closest point to x on the plane n·q = o (n a unit vector)."""
+    n, o = plane
+    r = o - (n[0] * x[0] + n[1] * x[1] + n[2] * x[2])
+    return x[0] + r * n[0], x[1] + r * n[1], x[2] + r * n[2]
+
+
 def _project_equalities(x: Vec, planes: list[tuple[Vec, float]]) -> Vec | None:
-    """Closest point to x on the intersection of the planes n·q = o (1 to 3 planes)."""
-    r = [o - (n[0] * x[0] + n[1] * x[1] + n[2] * x[2]) for n, o in planes]
+    """Closest point to x on the intersection of the planes n·q = o (1 to 3 planes); None when
+    two of them are parallel."""
     if len(planes) == 1:
-        n = planes[0][0]
-        return x[0] + r[0] * n[0], x[1] + r[0] * n[1], x[2] + r[0] * n[2]
+        return _project_plane(x, planes[0])
+    r = [o - (n[0] * x[0] + n[1] * x[1] + n[2] * x[2]) for n, o in planes]
     if len(planes) == 2:
         n1, n2 = planes[0][0], planes[1][0]
         c = n1[0] * n2[0] + n1[1] * n2[1] + n1[2] * n2[2]
@@ -274,7 +285,11 @@ def _project_equalities(x: Vec, planes: list[tuple[Vec, float]]) -> Vec | None:
         return None
     ca = (c[1] * a[2] - c[2] * a[1], c[2] * a[0] - c[0] * a[2], c[0] * a[1] - c[1] * a[0])
     ab = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-    return tuple((oa * bc[i] + ob * ca[i] + oc * ab[i]) / det for i in range(3))  # type: ignore[return-value]
+    return (
+        (oa * bc[0] + ob * ca[0] + oc * ab[0]) / det,
+        (oa * bc[1] + ob * ca[1] + oc * ab[1]) / det,
+        (oa * bc[2] + ob * ca[2] + oc * ab[2]) / det,
+    )
 
 
 class ProxyMesh:
@@ -324,7 +339,7 @@ class ProxyMesh:
         self.faces: list[int] = []
         self.stuck = False
 
-    def reset(self, x: Sequence[float]) -> None:
+    def reset(self, x: VecLike) -> None:
         """Put the proxy at x (m), out of contact (the start of a session)."""
         self.proxy = (float(x[0]), float(x[1]), float(x[2]))
         self.faces = []
@@ -353,7 +368,7 @@ class ProxyMesh:
         left: list[int] = []  # the face just walked off over a convex edge
         visited: list[int] = []
         hits: list[int] = []
-        for _ in range(24):
+        for _ in range(MAX_CONSTRAINT_STEPS):
             hit = idx.first_hit(current, target, faces + left)
             left = []
             if hit is not None:
@@ -391,7 +406,7 @@ class ProxyMesh:
             if not self._below(nb, x):
                 faces, target = [], x
                 continue
-            g = _project_equalities(x, self._planes([nb]))
+            g = _project_plane(x, self._planes([nb])[0])
             p1, p2 = idx.shared_edge(f, nb)
             far = next(k for k, v in enumerate(idx.face_vertices(nb)) if v not in (p1, p2))
             if idx.barycentric(nb, g)[far] < 0.0:  # the nearest point is back across the edge
@@ -424,7 +439,7 @@ class ProxyMesh:
         if all(n[0] * x[0] + n[1] * x[1] + n[2] * x[2] >= o for n, o in planes):
             return None  # lifting off: the path may meet other faces
         if len(faces) == 1:
-            g = _project_equalities(x, planes)
+            g = _project_plane(x, planes[0])
         else:  # a concave edge: one face or both may hold the proxy
             g = _project_half_spaces(x, planes)
             faces = [f for f in faces if self._on_plane(f, g)]
@@ -537,6 +552,7 @@ class ProxyMesh:
             return min(self.stiffness * depth, self.max_force), "surface"
         i0, i1, i2 = self.index.face_vertices(face)
         bd = self.bone_depth
+        assert bd is not None  # checked in __init__: tissue comes with the bone depth
         h = weights[0] * bd[i0] + weights[1] * bd[i1] + weights[2] * bd[i2]
         factor = 1.0
         for region in self.regions:
@@ -567,7 +583,7 @@ class PlaneWall:
         self.normal = _unit(self.normal, f"{self.name} normal")
         self.offset = sum(self.normal[i] * self.point[i] for i in range(3))
 
-    def reset(self, x: Sequence[float]) -> None:
+    def reset(self, x: VecLike) -> None:
         """Planes keep no state."""
 
     def step(self, x: Vec, v: Vec = (0.0, 0.0, 0.0)) -> Contact:
@@ -594,7 +610,7 @@ class Corner:
     name: str
     walls: tuple[PlaneWall, PlaneWall]
 
-    def reset(self, x: Sequence[float]) -> None:
+    def reset(self, x: VecLike) -> None:
         """Corners keep no state."""
 
     def step(self, x: Vec, v: Vec = (0.0, 0.0, 0.0)) -> Contact:
@@ -623,7 +639,7 @@ def _on_segment(x: Vec, p1: np.ndarray, p2: np.ndarray) -> Vec:
     return a[0] + t * d[0], a[1] + t * d[1], a[2] + t * d[2]
 
 
-def _unit(v: Sequence[float], name: str) -> Vec:
+def _unit(v: VecLike, name: str) -> Vec:
     norm = math.sqrt(sum(float(c) ** 2 for c in v))
     if len(v) != 3 or not math.isfinite(norm) or norm == 0.0:
         raise ParameterError(f"{name} must be a finite non-zero 3-vector, got {list(v)}")

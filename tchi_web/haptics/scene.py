@@ -14,7 +14,6 @@ cable tensions (always inside the limits) that a device would get.
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ from tchi_web.core import (
     Strategy,
     TchiError,
     TensionLimits,
+    VecLike,
     feasible_forces,
     forward_kinematics,
     map_force,
@@ -139,7 +139,7 @@ class HapticPipeline:
         self.scene = scene
         self._previous: tuple[float, tuple[float, float, float]] | None = None
 
-    def reset(self, position: Sequence[float]) -> None:
+    def reset(self, position: VecLike) -> None:
         """Start a new session with the fingertip at ``position`` (m)."""
         for obj in self.scene.objects:
             obj.renderer.reset(position)
@@ -168,7 +168,7 @@ class HapticPipeline:
                     deepest, name = c, obj.name
         return (fx, fy, fz), deepest, name
 
-    def step(self, t: float, position: Sequence[float]) -> HapticStep:
+    def step(self, t: float, position: VecLike) -> HapticStep:
         """Render one tick at time ``t`` (s) with the fingertip at ``position`` (m)."""
         x = (float(position[0]), float(position[1]), float(position[2]))
         desired, deepest, name = self.contact(t, x)
@@ -186,7 +186,7 @@ class HapticPipeline:
                 proxy=x,
                 desired=desired,
                 rendered=(0.0, 0.0, 0.0),
-                tensions=(limits.t_min,) * 3,
+                tensions=(limits.t_min, limits.t_min, limits.t_min),
                 feasible=False,
                 in_contact=deepest is not None,
                 saturated=(1, 2, 3),
@@ -276,8 +276,8 @@ def load_scene(path: str | Path) -> Scene:
             table.fail("type", f"a scene has at most one {kind}")
         objects.append(cls.parse(table, name, ctx))
         table.done()
-    back = next((o for o in objects if isinstance(o, BackObject)), None)
-    anatomy = back.anatomy if back is not None else None
+    backs = [o for o in objects if isinstance(o, BackObject)]
+    anatomy = backs[0].anatomy if backs else None
 
     regions = _regions(root, anatomy)
     takers = [o for o in objects if o.takes_regions]
@@ -354,7 +354,8 @@ def _regions(root: SceneTable, anatomy: Anatomy | None) -> list[Region]:
             if not isinstance(site, str) or site not in names:
                 known = ", ".join(anatomy.sites)  # type: ignore[union-attr]
                 table.fail("site", f"unknown site {site!r}; known: {known}")
-            centre = tuple(names[site]["skin"])
+            skin = names[site]["skin"]
+            centre = (float(skin[0]), float(skin[1]), float(skin[2]))
             if "centre" in table.data:
                 table.fail("centre", "give either site or centre, not both")
         else:

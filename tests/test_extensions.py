@@ -1,0 +1,127 @@
+"""The README's three extension examples (a transport, an object type, a panel), run as written.
+
+Each ```py block of the README's "Extending tchi-web" is executed once; the tests then use
+what it registered through the project's own entry points: `open_device` and the servo loop
+over real UNIX datagram sockets against the real emulator, `load_scene` and the haptic
+pipeline on a scene file naming the new type, and the browser app showing the new object and
+panel in a real chromium.
+"""
+
+import importlib
+import re
+import sys
+import threading
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from test_app import TOKEN, browser, free_port, open_page, wait_for
+
+from tchi_web.devices.device import FingerPhysics, scripted_target
+from tchi_web.devices.link import DeviceEmulator
+from tchi_web.devices.registry import listen_transport, open_device, parse_device_uri
+from tchi_web.devices.servo import ServoLoop
+from tchi_web.haptics.objects import OBJECT_TYPES
+from tchi_web.haptics.scene import SCENES, HapticPipeline, load_scene
+
+__all__ = ["browser"]  # the module-scoped browser fixture, shared
+
+
+@pytest.fixture(scope="module")
+def examples(tmp_path_factory) -> dict:
+    """The README's example blocks, each written to a module of its own and imported once (so
+    that the servo process can import them too): title -> the module."""
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```py\n(# Example: [^\n]*\n.*?)```", text, flags=re.S)
+    assert len(blocks) == 3, "the README shows a transport, an object type and a panel"
+    folder = tmp_path_factory.mktemp("readme_examples")
+    sys.path.insert(0, str(folder))
+    modules = {}
+    for k, block in enumerate(blocks):
+        (folder / f"readme_example_{k}.py").write_text(block)
+        title = block.splitlines()[0].removeprefix("# Example: ")
+        modules[title] = importlib.import_module(f"readme_example_{k}")
+    return modules
+
+
+def ball_scene(tmp_path):
+    scene = tmp_path / "ball.toml"
+    scene.write_text(
+        'title = "A ball"\n[device]\nlx = 0.8\nlz = 0.9\n'
+        '[[objects]]\ntype = "ball"\nname = "ball"\ncentre = [-0.35, 0.40, -0.30]\n'
+        "radius = 0.05\nstiffness = 400.0\n[fingertip]\nstart = [-0.35, 0.30, -0.30]\n"
+    )
+    return scene
+
+
+def test_a_registered_transport_drives_the_emulator(examples, tmp_path):
+    assert "a transport over UNIX datagram sockets, unixgram:///PATH" in examples
+    path = tmp_path / "tchi.sock"
+    uri = f"unixgram://{path}"
+    scene = load_scene(SCENES / "wall.toml")
+    transport, address = listen_transport(uri)
+    assert address == uri and parse_device_uri(uri).address == str(path)
+    physics = FingerPhysics(
+        scene.geometry,
+        scene.hardware,
+        scene.limits,
+        scene.start,
+        scripted_target("hold", scene.start),
+    )
+    emulator = DeviceEmulator(transport, physics, scene.limits)
+    thread = threading.Thread(target=emulator.serve, daemon=True)
+    thread.start()
+    try:
+        loop = ServoLoop(open_device(uri, scene), scene)
+        stats = loop.run(0.5)
+    finally:
+        emulator.stop_event.set()
+        thread.join(5)
+    assert not stats.link_lost and stats.ticks == 500
+    assert stats.link["received"] > 400  # a sample every tick, over the new transport
+    assert loop.state is not None and not loop.state.safe
+    assert np.linalg.norm(np.subtract(loop.state.step.position, scene.start)) < 0.002
+
+
+def test_a_registered_object_type_loads_and_renders(examples, tmp_path):
+    assert "ball" in OBJECT_TYPES
+    scene = load_scene(ball_scene(tmp_path))
+    (ball,) = scene.objects
+    assert ball.type == "ball" and scene.triangles == 1280  # a level-3 icosphere
+    pipeline = HapticPipeline(scene)
+    pipeline.reset(scene.start)
+    centre = np.array([-0.35, 0.40, -0.30])
+    inside = centre + np.array([0.0, -0.04, 0.0])  # 10 mm deep, on the side facing the base
+    step = pipeline.step(0.0, tuple(inside))
+    assert step.in_contact and step.object == "ball" and step.depth == pytest.approx(0.010)
+    np.testing.assert_allclose(step.desired, (0.0, -4.0, 0.0), atol=1e-9)  # 400 N/m x 10 mm
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[objects]]\ntype = "ball"\ncentre = [0, 0.4, 0]\n')
+    with pytest.raises(ValueError, match=r"bad.toml: objects\[0\].radius: is required"):
+        load_scene(bad)
+
+
+def test_a_panel_and_an_object_type_in_the_browser(examples, tmp_path, browser):
+    from tchi_web.app.panels import DEFAULT_PANELS
+    from tchi_web.app.server import TchiApp
+
+    height = examples["a panel showing the fingertip's height over the base"].HeightPanel
+    app = TchiApp(
+        ball_scene(tmp_path),
+        port=free_port(),
+        instructor_token=TOKEN,
+        panels=(*DEFAULT_PANELS, height),
+    )
+    app.start()
+    try:
+        page = open_page(browser, app.url)
+        names = page.evaluate("() => Object.keys(window.__viserSceneTree.getState())")
+        assert "/scene/ball" in names
+        shown = page.get_by_text(re.compile(r"Fingertip height y = 0\.\d{3} m"))
+        shown.wait_for(timeout=30000)
+        y = float(shown.inner_text().split("=")[1].removesuffix(" m"))
+        assert y == pytest.approx(app.loop.state.step.position[1], abs=0.002)
+        page.close()
+        wait_for(lambda: not app.panels, what="the departed page's panels dropped")
+    finally:
+        app.stop()
