@@ -2,8 +2,9 @@
 
 Prints median and p99 per call (µs) of forward kinematics, `check_force` and `map_force` with each
 strategy on single random poses and forces, with `numpy.linalg.solve` on the same 3x3 systems as
-the baseline (ratio = call / solve), then the points per second of `evaluate_workspace` on a
-100,000-point grid.
+the baseline (ratio = call / solve; every function warmed up alike), then `evaluate_workspace` on
+a 100,000-point grid against the same four outputs computed with numpy's batched linear algebra
+(both best of 5 after a warm-up, and checked to agree).
 
 Run: python bench/core.py [--calls N]
 """
@@ -97,24 +98,59 @@ def main() -> None:
     points = grid_points(
         np.linspace(-0.9, 0.2, 50), np.linspace(0.05, 0.6, 40), np.linspace(-1.0, 0.2, 50)
     )
-    evaluate_workspace(geometry, points[:1000], (0, -1, 0), limits)
-    times = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        evaluate_workspace(geometry, points, (-0.3, -0.9, -0.2), limits)
-        times.append(time.perf_counter() - t0)
-    best = min(times)
-    solve_t0 = time.perf_counter()
-    np.linalg.solve(
-        statics_jacobian(geometry, points), np.tile([-0.3, -0.9, -0.2], (len(points), 1))[..., None]
+    direction = np.array([-0.3, -0.9, -0.2])
+    ours = best_of(5, lambda: evaluate_workspace(geometry, points, direction, limits))
+    generic = best_of(5, lambda: generic_workspace(geometry, points, direction, limits))
+    ws = evaluate_workspace(geometry, points, direction, limits)
+    ref = generic_workspace(geometry, points, direction, limits)
+    agree = (
+        np.array_equal(ws.feasible, ref["feasible"])
+        and np.allclose(ws.max_force, ref["max_force"], rtol=1e-9)
+        and np.allclose(ws.inscribed_radius, ref["inscribed_radius"], rtol=1e-9)
+        and np.allclose(ws.condition, ref["condition"], rtol=1e-6)
     )
-    solve_s = time.perf_counter() - solve_t0
     print(
-        f"evaluate_workspace {len(points)} points: {best * 1e3:.1f} ms "
-        f"({len(points) / best / 1e6:.2f} M points/s; target < 200 ms); "
-        f"batched jacobian + numpy.linalg.solve on the same grid: {solve_s * 1e3:.1f} ms "
-        f"(ratio {best / solve_s:.2f})"
+        f"evaluate_workspace {len(points)} points: {ours * 1e3:.1f} ms "
+        f"({len(points) / ours / 1e6:.2f} M points/s; target < 200 ms); the same four outputs "
+        f"with numpy's batched linalg (solve, det, cond, cross): {generic * 1e3:.1f} ms -> "
+        f"{generic / ours:.1f}x faster; outputs agree: {agree} (both best of 5 after a warm-up)"
     )
+
+
+def best_of(n: int, fn) -> float:
+    """The shortest of ``n`` timed calls after one warm-up call, s."""
+    fn()
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def generic_workspace(geometry, points, direction, limits) -> dict:
+    """`evaluate_workspace`'s outputs the generic way: A per point, numpy.linalg for the rest."""
+    d = direction / np.linalg.norm(direction)
+    A = statics_jacobian(geometry, points)
+    w = np.linalg.solve(A, np.broadcast_to(d, points.shape)[..., None])[..., 0]
+    positive = np.all(w > 0.0, axis=1)
+    with np.errstate(divide="ignore"):
+        upper = np.min(np.where(w > 0.0, limits.t_max / w, np.inf), axis=1)
+        lower = np.max(np.where(w > 0.0, limits.t_min / w, 0.0), axis=1)
+    feasible = positive & (lower <= upper)
+    u = np.swapaxes(A, 1, 2)  # rows: the unit cable vectors
+    cross = np.stack(
+        [np.cross(u[:, 1], u[:, 2]), np.cross(u[:, 2], u[:, 0]), np.cross(u[:, 0], u[:, 1])],
+        axis=1,
+    )
+    span = limits.t_max - limits.t_min
+    radius = 0.5 * span * np.abs(np.linalg.det(A)) / np.linalg.norm(cross, axis=2).max(axis=1)
+    return {
+        "feasible": feasible,
+        "max_force": np.where(feasible, upper, 0.0),
+        "inscribed_radius": radius,
+        "condition": np.linalg.cond(A),
+    }
 
 
 if __name__ == "__main__":

@@ -2,8 +2,11 @@
 
 Runs `HapticPipeline.step` (contact, tissue force, friction, map_force, tensions) along a scripted
 palpation session (12 candidate sites pressed and rubbed, then a sweep down the midline) and
-prints the median and p99 per step. As the baseline it times `trimesh.proximity.closest_point`
-(the naive query) on points of the same trajectory, printed as a ratio. Then it replays the
+prints the median, p99 and max per step in contact (and over every tick). The baselines run on
+points of the same session where the finger is in contact: a cold `MeshIndex` segment query (the
+cast a touch-down makes, with no proxy state to reuse) and `trimesh.proximity.closest_point`, one
+point per call and all points in one batched call, each printed as a ratio to the in-contact
+step. Then it replays the
 session without friction and compares the proxy's distance to the fingertip with the exact
 closest-point distance (the proxy's distance error). Last, the tissue along the midline:
 the force 4 mm under the skin over each spinous process against the gap below it, and the
@@ -38,6 +41,19 @@ def run(pipeline: HapticPipeline, t: np.ndarray, positions: np.ndarray):
     return steps, times / 1e3
 
 
+def per_call_us(fn, args_list) -> np.ndarray:
+    """Time one call per argument tuple (µs each), after a warm-up pass over a few."""
+    for args in args_list[:20]:
+        fn(*args)
+    out = np.empty(len(args_list))
+    clock = time.perf_counter_ns
+    for i, args in enumerate(args_list):
+        t0 = clock()
+        fn(*args)
+        out[i] = clock() - t0
+    return out / 1e3
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -62,28 +78,49 @@ def main() -> None:
         f"({100 * contact.mean():.0f}% in contact, {100 * feasible[contact].mean():.0f}% of "
         "contact forces renderable as asked)"
     )
-    med, p99 = np.median(times), np.percentile(times, 99)
-    print(
-        f"pipeline step: median {med:.1f} µs, p99 {p99:.1f} µs, max {times.max():.0f} µs "
-        f"(targets: median <= 50 µs, p99 <= 200 µs)"
-    )
     in_contact = times[contact]
+    med = float(np.median(in_contact))
     print(
-        f"  in contact: median {np.median(in_contact):.1f} µs, p99 "
-        f"{np.percentile(in_contact, 99):.1f} µs"
+        f"pipeline step in contact ({contact.sum()} steps): median {med:.1f} µs, p99 "
+        f"{np.percentile(in_contact, 99):.1f} µs, max {in_contact.max():.0f} µs "
+        "(targets: median <= 50 µs, p99 <= 200 µs)"
+    )
+    print(
+        f"  every tick ({len(times)}, free space included): median {np.median(times):.1f} µs, "
+        f"p99 {np.percentile(times, 99):.1f} µs, max {times.max():.0f} µs"
     )
 
-    pick = np.linspace(0, len(t) - 1, args.baseline_points).astype(int)
+    # Baselines, on points of the same session where the finger touches the skin.
+    touching = np.flatnonzero(contact)
+    pick = touching[np.linspace(0, len(touching) - 1, args.baseline_points).astype(int)]
+    index = scene.objects[0].renderer.index
+    casts = []  # a touch-down: the segment from 20 mm out along the skin normal to the point
+    for i in pick:
+        proxy = np.asarray(steps[i].proxy)
+        normal = np.asarray(
+            index.vertex_normals[np.argmin(np.linalg.norm(index.vertices - proxy, axis=1))]
+        )
+        casts.append((tuple((proxy + 0.02 * normal).tolist()), tuple(positions[i].tolist())))
+    cold = per_call_us(lambda a, b: index.first_hit(a, b), casts)
     trimesh.proximity.closest_point(skin, positions[pick[:2]])  # build its tree first
-    base = np.empty(len(pick))
-    for k, i in enumerate(pick):
-        t0 = time.perf_counter_ns()
-        trimesh.proximity.closest_point(skin, positions[i : i + 1])
-        base[k] = (time.perf_counter_ns() - t0) / 1e3
+    single = per_call_us(
+        lambda q: trimesh.proximity.closest_point(skin, q), [(positions[i : i + 1],) for i in pick]
+    )
+    t0 = time.perf_counter_ns()
+    trimesh.proximity.closest_point(skin, positions[pick])
+    batched = (time.perf_counter_ns() - t0) / 1e3 / len(pick)
+    print(f"baselines on {len(pick)} contact points (the in-contact step median / baseline):")
     print(
-        f"baseline trimesh.proximity.closest_point on {len(pick)} of the points: median "
-        f"{np.median(base):.0f} µs -> pipeline is {np.median(base) / med:.0f}x faster "
-        "(target >= 100x)"
+        f"  a cold MeshIndex segment query (a touch-down cast, no proxy state): median "
+        f"{np.median(cold):.1f} µs -> the step costs {med / np.median(cold):.2f}x of it"
+    )
+    print(
+        f"  trimesh.proximity.closest_point, one point per call: median {np.median(single):.0f} "
+        f"µs -> the step is {np.median(single) / med:.0f}x faster (target >= 100x)"
+    )
+    print(
+        f"  trimesh.proximity.closest_point, all {len(pick)} points in one call: {batched:.0f} "
+        f"µs per point -> the step is {batched / med:.0f}x faster"
     )
 
     frictionless = load_scene(SCENES / "back.toml")
