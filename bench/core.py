@@ -12,9 +12,9 @@ Run: python bench/core.py [--calls N]
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
+from timing import best_of, per_call_us
 
 from tchi_web import (
     STRATEGIES,
@@ -28,19 +28,6 @@ from tchi_web import (
     map_force,
     statics_jacobian,
 )
-
-
-def per_call_us(fn, args_list) -> np.ndarray:
-    """Time one call per argument tuple (µs each), after a warm-up pass."""
-    for args in args_list[:200]:
-        fn(*args)
-    out = np.empty(len(args_list))
-    clock = time.perf_counter_ns
-    for i, args in enumerate(args_list):
-        t0 = clock()
-        fn(*args)
-        out[i] = clock() - t0
-    return out / 1e3
 
 
 def main() -> None:
@@ -115,17 +102,6 @@ def main() -> None:
         f"with numpy's batched linalg (solve, det, cond, cross): {generic * 1e3:.1f} ms -> "
         f"{generic / ours:.1f}x faster; outputs agree: {agree} (both best of 5 after a warm-up)"
     )
-
-
-def best_of(n: int, fn) -> float:
-    """The shortest of ``n`` timed calls after one warm-up call, s."""
-    fn()
-    times = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def generic_workspace(geometry, points, direction, limits) -> dict:

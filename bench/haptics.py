@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 import trimesh
+from timing import per_call_us
 
 from tchi_web.haptics.render import Friction
 from tchi_web.haptics.scene import SCENES, HapticPipeline, load_scene
@@ -39,19 +40,6 @@ def run(pipeline: HapticPipeline, t: np.ndarray, positions: np.ndarray):
         steps.append(pipeline.step(ti, p))
         times[i] = clock() - t0
     return steps, times / 1e3
-
-
-def per_call_us(fn, args_list) -> np.ndarray:
-    """Time one call per argument tuple (µs each), after a warm-up pass over a few."""
-    for args in args_list[:20]:
-        fn(*args)
-    out = np.empty(len(args_list))
-    clock = time.perf_counter_ns
-    for i, args in enumerate(args_list):
-        t0 = clock()
-        fn(*args)
-        out[i] = clock() - t0
-    return out / 1e3
 
 
 def main() -> None:

@@ -54,6 +54,21 @@ def _number(text: str) -> float:
     return value
 
 
+def _scene_argument(p: argparse.ArgumentParser, what: str = "") -> None:
+    p.add_argument(
+        "--scene",
+        default=None,
+        help=f"scene file {what + ' ' if what else ''}(default: the bundled back, back.toml; "
+        "a bundled scene's name alone also works)",
+    )
+
+
+def _mode_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--mode", choices=MODES, default="force", help="servo control mode (default force)"
+    )
+
+
 def _solve_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "solve",
@@ -184,7 +199,7 @@ def _inspect_parser(sub: argparse._SubParsersAction) -> None:
         description="Load and validate a scene and summarise it: device, limits, objects, "
         "triangles, landmarks and where contact forces cannot be rendered.",
     )
-    p.add_argument("--scene", default=None, help="scene file (default: the bundled back)")
+    _scene_argument(p)
     p.add_argument(
         "--force",
         type=_number,
@@ -324,8 +339,8 @@ def _run_parser(sub: argparse._SubParsersAction) -> None:
         help="sim[?script=hold|push|palpate], udp://HOST:PORT, serial://PATH, "
         "replay://FILE (default sim)",
     )
-    p.add_argument("--scene", default=None, help="scene file (default scenes/back.toml)")
-    p.add_argument("--mode", choices=MODES, default="force")
+    _scene_argument(p)
+    _mode_argument(p)
     p.add_argument(
         "--target",
         default=None,
@@ -437,7 +452,7 @@ def _emulate_parser(sub: argparse._SubParsersAction) -> None:
         required=True,
         help="udp://HOST:PORT (port 0 picks one) or serial://pty (a pseudo-terminal)",
     )
-    p.add_argument("--scene", default=None, help="scene file for geometry, limits, start")
+    _scene_argument(p, "for geometry, limits and the start")
     p.add_argument(
         "--script",
         choices=SCRIPTS,
@@ -506,7 +521,7 @@ def _serve_parser(sub: argparse._SubParsersAction) -> None:
         description="Start the servo loop and a viser server that shows the TCHI, its forces "
         "and the scene live in the browser.",
     )
-    p.add_argument("--scene", default=None, help="scene file (default scenes/back.toml)")
+    _scene_argument(p)
     p.add_argument(
         "--device",
         default=None,
@@ -520,7 +535,7 @@ def _serve_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="token that unlocks the instructor role (default: random, printed)",
     )
-    p.add_argument("--mode", choices=MODES, default="force")
+    _mode_argument(p)
     p.set_defaults(run=_serve)
 
 

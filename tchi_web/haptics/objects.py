@@ -408,6 +408,12 @@ def _wall(
     )
 
 
+def _wall_keys(table: SceneTable, ctx: LoadContext) -> tuple[float, Ramp, Vec]:
+    """The keys a plane and a corner share: damping (N·s/m), ramp, a point on the wall (m)."""
+    damping = table.number("damping", ctx.material.damping, low=0.0, high=1e3)
+    return damping, parse_ramp(table), table.vector("point", REQUIRED)
+
+
 @register_object
 class PlaneObject(SceneObject):
     """The paper's virtual wall (``type = "plane"``: ``point``, ``normal`` towards free space,
@@ -418,9 +424,7 @@ class PlaneObject(SceneObject):
 
     @classmethod
     def parse(cls, table: SceneTable, name: str, ctx: LoadContext) -> PlaneObject:
-        damping = table.number("damping", ctx.material.damping, low=0.0, high=1e3)
-        ramp = parse_ramp(table)
-        point = table.vector("point", REQUIRED)
+        damping, ramp, point = _wall_keys(table, ctx)
         normal = table.vector("normal", REQUIRED, unit=True)
         return cls(name, _wall(table, name, "normal", normal, ramp, point, damping))
 
@@ -437,9 +441,7 @@ class CornerObject(SceneObject):
 
     @classmethod
     def parse(cls, table: SceneTable, name: str, ctx: LoadContext) -> CornerObject:
-        damping = table.number("damping", ctx.material.damping, low=0.0, high=1e3)
-        ramp = parse_ramp(table)
-        point = table.vector("point", REQUIRED)
+        damping, ramp, point = _wall_keys(table, ctx)
         normals = table.raw("normals", REQUIRED)
         if not isinstance(normals, list) or len(normals) != 2:
             table.fail("normals", "must be two 3-vectors")
