@@ -218,9 +218,13 @@ def _inspect(args: argparse.Namespace) -> int:
     feasibility = scene.contact_feasibility(args.force)
     objects = []
     for obj in scene.objects:
-        drawn = obj.triangles()
-        entry: dict = {"name": obj.name, "type": obj.type, "triangles": drawn.pop(obj.name, 0)}
-        entry.update({f"{k.replace('/', '_')}_triangles": n for k, n in drawn.items()})
+        index = obj.mesh_index
+        entry: dict = {
+            "name": obj.name,
+            "type": obj.type,
+            "touched_triangles": 0 if index is None else len(index.faces),
+            "drawn_triangles": obj.triangles(),
+        }
         if obj.name in feasibility:
             entry["contact_feasible_share"] = float(feasibility[obj.name].mean())
         objects.append(entry)
@@ -269,8 +273,13 @@ def _inspect(args: argparse.Namespace) -> int:
                 f"{100 * share:.1f}% of its vertices"
             )
         )
-        print(f"object     {entry['name']} ({entry['type']}, {entry['triangles']} triangles){note}")
-    print(f"triangles  {scene.triangles}")
+        touched = entry["touched_triangles"]
+        surface = f", {touched} touched" if touched else ""
+        drawn = sum(entry["drawn_triangles"].values())
+        print(
+            f"object     {entry['name']} ({entry['type']}, {drawn} triangles drawn{surface}){note}"
+        )
+    print(f"triangles  {scene.triangles} drawn")
     if landmarks:
         print("landmarks  " + " ".join(landmarks) + f"; {len(sites)} candidate sites")
     for r in scene.regions:

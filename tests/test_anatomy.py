@@ -92,3 +92,16 @@ def test_generation_reproduces_the_committed_assets(back):
     np.testing.assert_allclose(fresh.spine.vertices, back.spine.vertices, atol=1e-9)
     np.testing.assert_allclose(fresh.tissue_depth, back.tissue_depth, atol=1e-6)
     assert fresh.landmarks["T6"]["bone"] == pytest.approx(back.landmarks["T6"]["bone"])
+
+
+def test_left_and_right_are_the_patients(back):
+    """Anatomically the patient's left is (into the body) x (down the spine): for a person lying
+    prone, seen from behind with the head up, it is on the viewer's left."""
+    down = np.array(back.landmarks["L5"]["skin"]) - np.array(back.landmarks["C7"]["skin"])
+    for level in ("T2", "T4", "T6", "T8", "T10", "T12"):
+        into = -np.array(back.landmarks[level]["normal"])
+        left = np.cross(into, down)
+        across = np.array(back.sites[f"{level} left"]["skin"]) - back.sites[f"{level} right"]["skin"]
+        assert np.dot(across, left) > 0.9 * np.linalg.norm(across) * np.linalg.norm(left)
+    marks = back.torso.marks
+    assert np.dot(marks["left"] - marks["right"], left) > 0

@@ -145,12 +145,14 @@ def test_inspect_json(cli):
     out = run.json()
     assert out["geometry"] == {"lx": 1.2, "lz": 1.2}
     assert out["limits"]["t_min"] == 0.22 and out["limits"]["t_max"] > 16
-    assert out["triangles"] >= 100_000
-    assert [o["type"] for o in out["objects"]] == ["back"]
+    (back,) = out["objects"]
+    assert back["type"] == "back" and back["touched_triangles"] == 52_576  # the skin patch
+    assert back["drawn_triangles"]["spine"] == 97_920
+    assert out["triangles"] == sum(back["drawn_triangles"].values())
     assert len(out["landmarks"]) == 18 and len(out["sites"]) == 12
     for mark in out["landmarks"].values():
         assert set(mark) == {"bone", "skin", "normal"} and len(mark["bone"]) == 3
-    assert 0.6 < out["objects"][0]["contact_feasible_share"] <= 1.0
+    assert back["contact_feasible_share"] == pytest.approx(0.76, abs=0.005)  # the README's 76%
 
 
 def test_inspect_text_and_bad_scene(cli, tmp_path):

@@ -16,6 +16,7 @@ A new panel is one subclass of `Panel` added to the app's panels.
 from __future__ import annotations
 
 import secrets
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from functools import cached_property
@@ -25,7 +26,7 @@ import numpy as np
 import viser
 import viser.uplot
 
-from tchi_web.app.view import FORCE_SCALE_M_PER_N, Display
+from tchi_web.app.view import VIEWS, Display, View, camera_pose, tension_bar
 from tchi_web.core import STRATEGIES, Strategy
 
 if TYPE_CHECKING:
@@ -38,10 +39,12 @@ __all__ = [
     "FingertipPanel",
     "ForcePanel",
     "Frame",
+    "LegendPanel",
     "LoopPanel",
     "Panel",
     "PlotsPanel",
     "RolePanel",
+    "ViewPanel",
     "WorkspacePanel",
 ]
 
@@ -52,6 +55,9 @@ SOURCES = {  # what drives the fingertip, by simulated script
     "(drag /tchi/target to take the hand)",
 }
 QUANTITIES = ("feasible", "largest force", "inscribed radius", "condition number")
+VERDICT_HOLD_S = 3.0
+"""Between touches the force read-out shows the last contact's verdict for this long, s."""
+ARROW_SCALES_M_PER_N = (0.01, 0.02, 0.04, 0.06, 0.1)
 TIMING_WINDOW_S = 2.0
 """The loop panel's timing figures cover the last this many seconds."""
 PLOT_COLOURS = ("#d62728", "#2ca02c", "#1f77b4")
@@ -66,32 +72,52 @@ class Frame:
 
     @cached_property
     def force_text(self) -> str:
-        """The force panel's read-out: verdicts, L/x0/z0, tensions, mapping, the reason."""
-        d, scene = self.display, self.app.scene
-        check, limits = d.check, scene.limits
-        if check is None:
+        """The force panel's read-out: both verdicts and why they differ, L/x0/z0, each
+        tension against the limits, the mapping, the reason. While palpating, between
+        touches it holds the last contact's verdict (for `VERDICT_HOLD_S`) instead of
+        flickering to "no force"."""
+        d, app = self.display, self.app
+        if d.check is None:
             return "The fingertip is on the base plane y = 0: no force can be rendered."
-        desired = bool(np.any(d.desired))
-        if not desired:
-            head = (
-                "**No force desired** (free space): taut cables cannot render zero; "
-                "the finger feels the bias force A·t_min"
+        now = time.monotonic()
+        if np.any(d.desired):
+            text = self._verdict(d)
+            app.last_verdict = (now, text)
+            return text
+        held = app.last_verdict
+        if app.force_source == "contact" and held and now - held[0] < VERDICT_HOLD_S:
+            return f"*Last contact, {now - held[0]:.1f} s ago:*  \n{held[1]}"
+        return (
+            "**No force desired** (free space): taut cables cannot render zero; the finger "
+            "feels the bias force A·t_min = " + ", ".join(f"{f:+.2f}" for f in d.rendered) + " N"
+        )
+
+    def _verdict(self, d: Display) -> str:
+        check, scene = d.check, self.app.scene
+        assert check is not None
+        limits = scene.limits
+        lines = []
+        if check.feasible:
+            lines.append(
+                f"**Feasible**: every tension within {limits.t_min:.2f}..{limits.t_max:.2f} N"
             )
         else:
-            verdict = "feasible" if check.projection_feasible else "NOT feasible"
-            head = (
-                f"**{'Feasible' if check.feasible else 'NOT feasible'}** "
-                f"(paper's projection test, eq. 20: {verdict})"
+            lines.append(f"**NOT feasible** with the limits: {check.reason}")
+        paper = "feasible" if check.projection_feasible else "NOT feasible"
+        note = ""
+        if check.projection_feasible and not check.feasible:
+            note = (
+                " (it asks only t > 0; the device also needs t_min "
+                f"{limits.t_min:.2f} N <= t <= t_max {limits.t_max:.2f} N)"
             )
-        lines = [head]
+        lines.append(f"Paper's projection test, eq. 20: {paper}{note}")
         if np.isfinite(check.L):
             lines.append(
                 f"L = {check.L:+.3f} m, x0 = {check.x0:+.3f} m, z0 = {check.z0:+.3f} m (eqs. 16-17)"
             )
-        if desired:
-            for i, t in enumerate(check.tensions, start=1):
-                ok = limits.t_min <= t <= limits.t_max
-                lines.append(f"t{i} = {t:+.3f} N {'pass' if ok else 'FAIL'}")
+        for i, t in enumerate(check.tensions, start=1):
+            ok = limits.t_min <= t <= limits.t_max
+            lines.append(f"t{i} = {t:+.3f} N {'pass' if ok else 'FAIL'}")
         if d.force_set is not None:
             lines.append(
                 f"capacity margin {d.force_set.margin(d.desired):+.3f} N, "
@@ -103,11 +129,6 @@ class Frame:
             + " N; cables "
             + ", ".join(f"{t:.2f}" for t in d.tensions)
             + " N"
-        )
-        if check.reason and desired:
-            lines.append(f"Why: {check.reason}")
-        lines.append(
-            f"Arrows: {1 / FORCE_SCALE_M_PER_N:.0f} N per m (orange desired, green rendered)"
         )
         return "  \n".join(lines)
 
@@ -132,6 +153,11 @@ class Frame:
             f"link {'LOST' if st.link_lost else 'ok'}; faults "
             f"{', '.join(st.faults) or 'none'}"
         )
+
+
+def _mm(v) -> tuple[float, float, float]:
+    """A point rounded to 0.1 mm, for display in a vector field (m)."""
+    return (round(float(v[0]), 4), round(float(v[1]), 4), round(float(v[2]), 4))
 
 
 class Panel(ABC):
@@ -218,7 +244,9 @@ class DevicePanel(Panel):
         self.lx = gui.add_number("Lx (m)", g.lx, min=0.1, max=5.0, step=0.01)
         self.lz = gui.add_number("Lz (m)", g.lz, min=0.1, max=5.0, step=0.01)
         self.t_min = gui.add_number("t_min (N)", lim.t_min, min=0.0, max=50.0, step=0.01)
-        self.t_max = gui.add_number("t_max (N)", lim.t_max, min=0.1, max=100.0, step=0.1)
+        self.t_max = gui.add_number(
+            "t_max (N)", round(lim.t_max, 3), min=0.1, max=100.0, step=0.001
+        )
         self.pulley = gui.add_number(
             "Pulley radius (m)", hw.pulley_radius_m, min=0.002, max=0.1, step=0.001
         )
@@ -241,7 +269,7 @@ class DevicePanel(Panel):
     def sync(self) -> None:
         g, lim, hw = self.app.scene.geometry, self.app.scene.limits, self.app.scene.hardware
         self.lx.value, self.lz.value = g.lx, g.lz
-        self.t_min.value, self.t_max.value = lim.t_min, lim.t_max
+        self.t_min.value, self.t_max.value = round(lim.t_min, 3), round(lim.t_max, 3)
         self.pulley.value = hw.pulley_radius_m
 
 
@@ -254,9 +282,7 @@ class FingertipPanel(Panel):
         script = self.app.script
         self.source = gui.add_markdown(f"Source: {SOURCES.get(script or '', '**device**')}")
         start = self.app.scene.start
-        self.position = gui.add_vector3(
-            "Position (m)", (float(start[0]), float(start[1]), float(start[2])), step=0.001
-        )
+        self.position = gui.add_vector3("Position (m)", _mm(start), step=0.001)
         self.position.on_update(self._moved)
         self.controls = [self.position]
         if script in ("push", "palpate"):
@@ -275,9 +301,9 @@ class FingertipPanel(Panel):
         self.app.resume_script()
 
     def update(self, frame: Frame) -> None:
-        if not self.app.is_instructor(self.client):
-            p = frame.display.position
-            self.position.value = (float(p[0]), float(p[1]), float(p[2]))
+        """The fields follow the fingertip, unless an instructor is typing a point."""
+        if not self.app.is_instructor(self.client) or not self.app.hand_held:
+            self.position.value = _mm(frame.display.position)
 
 
 class ForcePanel(Panel):
@@ -336,24 +362,31 @@ class ForcePanel(Panel):
 
 
 class ExamplesPanel(Panel):
-    """The guided tour of the paper's three examples."""
+    """The guided tour of the paper's three examples, each explained, and the way back."""
 
     title = "Paper examples"
 
     def add(self, gui: viser.GuiApi) -> None:
-        self.caption = gui.add_markdown(
-            self.app.scene.caption
-            or "A guided tour of the paper's three examples at L = (0.4, 0.6, 1.0) m."
-        )
+        self.caption = gui.add_markdown(self.app.tour_caption())
         self.buttons = [gui.add_button(f"Example {k}") for k in (1, 2, 3)]
         for k, button in enumerate(self.buttons, start=1):
             button.on_click(lambda event, k=k: self._example(event, k))
-        self.controls = list(self.buttons)
+        self.back = gui.add_button("Back to the scene")
+        self.back.on_click(self._back)
+        self.controls = [*self.buttons, self.back]
 
     def _example(self, event: viser.GuiEvent, k: int) -> None:
         if self.refused(event):
             return
         self.app.show_paper_example(k)
+
+    def _back(self, event: viser.GuiEvent) -> None:
+        if self.refused(event):
+            return
+        self.app.back_to_the_scene()
+
+    def sync(self) -> None:
+        self.caption.content = self.app.tour_caption()
 
 
 class PlotsPanel(Panel):
@@ -370,24 +403,41 @@ class PlotsPanel(Panel):
     def add(self, gui: viser.GuiApi) -> None:
         self.plots = []
         for title, labels in self.SERIES:
-            series = (
-                viser.uplot.Series(label="t (s)"),
-                *(
-                    viser.uplot.Series(label=label, stroke=colour, width=2)
-                    for label, colour in zip(labels, PLOT_COLOURS, strict=True)
-                ),
-            )
             data = tuple(np.zeros(2) for _ in range(4))
-            self.plots.append(gui.add_uplot(data, series, title=title, aspect=2.0))
+            self.plots.append(
+                gui.add_uplot(
+                    data,
+                    self._series(labels, None),
+                    title=title,
+                    aspect=1.6,
+                    scales={"x": {"time": False}},
+                    axes=({"label": "t (s), 0 = now"}, {"size": 52}),
+                )
+            )
+
+    @staticmethod
+    def _series(labels: tuple[str, str, str], now) -> tuple:
+        """The series, each label with its current value (uPlot shows "--" off the cursor)."""
+        return (
+            viser.uplot.Series(label="t (s)"),
+            *(
+                viser.uplot.Series(
+                    label=label if now is None else f"{label} {now[k]:+.3f}",
+                    stroke=colour,
+                    width=2,
+                )
+                for k, (label, colour) in enumerate(zip(labels, PLOT_COLOURS, strict=True))
+            ),
+        )
 
     def plot(self, history: History) -> None:
         if len(history.t) < 2:
             return
         t = history.t - history.t[-1]
-        for handle, block in zip(
-            self.plots, (history.position, history.rendered, history.tensions), strict=True
-        ):
+        blocks = (history.position, history.rendered, history.tensions)
+        for handle, block, (_, labels) in zip(self.plots, blocks, self.SERIES, strict=True):
             handle.data = (t, block[:, 0], block[:, 1], block[:, 2])
+            handle.series = self._series(labels, block[-1])
 
 
 class WorkspacePanel(Panel):
@@ -402,8 +452,16 @@ class WorkspacePanel(Panel):
         self.quantity = gui.add_dropdown("Show", QUANTITIES)
         self.go = gui.add_button("Compute slice")
         self.progress = gui.add_progress_bar(0.0, visible=False)
-        self.controls = [self.direction, self.y, self.quantity, self.go]
+        self.legend = gui.add_markdown("", visible=False)
+        self.clear = gui.add_button("Clear the slice", visible=False)
+        self.controls = [self.direction, self.y, self.quantity, self.go, self.clear]
         self.go.on_click(self._compute)
+        self.clear.on_click(self._clear)
+
+    def _clear(self, event: viser.GuiEvent) -> None:
+        if self.refused(event):
+            return
+        self.app.clear_workspace()
 
     def _compute(self, event: viser.GuiEvent) -> None:
         if self.refused(event):
@@ -428,6 +486,88 @@ class WorkspacePanel(Panel):
         self.go.disabled = not self.app.is_instructor(self.client)
         self.client.add_notification("Workspace", message, color="blue", auto_close_seconds=5.0)
 
+    def sync(self) -> None:
+        legend = self.app.workspace_legend
+        self.legend.visible = self.clear.visible = bool(legend)
+        self.legend.content = legend
+
+
+class ViewPanel(Panel):
+    """Camera presets for this browser, labels, and the arrows' scale (a view, not a change:
+    anyone may use it)."""
+
+    title = "View"
+
+    def add(self, gui: viser.GuiApi) -> None:
+        self.view: View = self.app.view.default_view
+        buttons = gui.add_button_group("Camera", VIEWS)
+        buttons.on_click(lambda event: self.look(event.target.value))  # type: ignore[arg-type]
+        self.labels = None
+        if self.app.scene.anatomy is not None:
+            self.labels = gui.add_checkbox("Landmarks and sites", True)
+            self.labels.on_update(
+                lambda _: self.app.view.show_labels(bool(self.labels and self.labels.value))
+            )
+        self.scale = gui.add_dropdown(
+            "Arrows: 1 N =",
+            tuple(f"{100 * m:g} cm" for m in ARROW_SCALES_M_PER_N),
+            initial_value=f"{100 * self.app.view.arrow_m_per_n:g} cm",
+        )
+        self.scale.on_update(self._scale)
+
+    def _scale(self, event: viser.GuiEvent) -> None:
+        if event.client is not None:
+            self.app.set_arrow_scale(float(self.scale.value.removesuffix(" cm")) / 100)
+
+    def look(self, view: View) -> None:
+        """Frame this browser's camera on a preset view."""
+        self.view = view
+        camera = self.client.camera
+        width, height = 1280, 800
+        if camera.update_timestamp != 0.0:
+            width, height = camera.image_width, camera.image_height
+        display = self.app.display
+        fingertip = display.position if display is not None else self.app.scene.start
+        pose = camera_pose(
+            view, self.app.scene, np.asarray(fingertip), width_px=width, height_px=height
+        )
+        with self.client.atomic():
+            camera.up_direction = pose.up
+            camera.fov = pose.fov
+            camera.look_at = pose.look_at
+            camera.position = pose.position
+
+    def update(self, frame: Frame) -> None:
+        if self.view == "Close-up":  # the close-up follows the fingertip
+            self.look("Close-up")
+
+    def sync(self) -> None:
+        self.scale.value = f"{100 * self.app.view.arrow_m_per_n:g} cm"
+
+
+class LegendPanel(Panel):
+    """What the colours and shapes of the 3D scene mean."""
+
+    title = "Legend"
+
+    def add(self, gui: viser.GuiApi) -> None:
+        self.bar = gui.add_image(tension_bar(self.app.scene.limits), label="Cable tension")
+        self.text = gui.add_markdown("")
+        self.sync()
+
+    def sync(self) -> None:
+        lim = self.app.scene.limits
+        self.bar.image = tension_bar(lim)
+        self.text.content = (
+            f"Cables: blue at t_min {lim.t_min:.2f} N to red at t_max {lim.t_max:.2f} N; "
+            "**grey** at t_min (slack), **magenta** at t_max (saturated).  \n"
+            f"Arrows: **orange** desired, **green** rendered force; 1 N = "
+            f"{100 * self.app.view.arrow_m_per_n:g} cm.  \n"
+            "Blue **tetrahedron** B1B2B3P: only forces pointing into it can be rendered.  \n"
+            "**Projection** (Figs. 4-5): from P along the desired force to y = 0; its point "
+            "is **green** inside the base triangle (renderable), **red** outside."
+        )
+
 
 class LoopPanel(Panel):
     """The servo loop's health: rate, jitter, stale samples, link, faults."""
@@ -443,6 +583,8 @@ class LoopPanel(Panel):
 
 
 DEFAULT_PANELS: Sequence[type[Panel]] = (
+    ViewPanel,
+    LegendPanel,
     RolePanel,
     DevicePanel,
     FingertipPanel,

@@ -27,8 +27,8 @@ from typing import Any, Literal
 import numpy as np
 import viser
 
-from tchi_web.app.panels import DEFAULT_PANELS, Frame, Panel
-from tchi_web.app.view import Display, SceneView
+from tchi_web.app.panels import DEFAULT_PANELS, Frame, Panel, ViewPanel
+from tchi_web.app.view import Display, SceneView, View
 from tchi_web.core import (
     Geometry,
     Strategy,
@@ -127,6 +127,11 @@ class TchiApp:
         self.force_source: Literal["contact", "typed"] = "typed" if demo is not None else "contact"
         self.typed_force = np.zeros(3) if demo is None else np.asarray(demo, dtype=float)
         self.show_force_set = demo is not None  # shown for the paper's demos; a toggle else
+        self.last_verdict: tuple[float, str] | None = None  # (monotonic s, the read-out)
+        self.hand_held = False  # an instructor holds the simulated hand at a point
+        self.workspace_legend = ""
+        self.tour_step = 0  # the paper example shown by the tour (0: the scene's own)
+        self._own = self._settings()
         self.instructors: set[int] = set()
         self._history: deque = deque(maxlen=int(HISTORY_S * update_hz))
         self.display: Display | None = None
@@ -189,15 +194,111 @@ class TchiApp:
             self.scene.hardware, self.scene.limits = hw, limits
             self.loop.send(SetLimits(limits, hw))
 
+    def _settings(self) -> tuple:
+        s = self.scene
+        return (
+            s.geometry,
+            s.limits,
+            s.hardware,
+            s.strategy,
+            self.force_source,
+            self.typed_force.copy(),
+            self.show_force_set,
+        )
+
     def set_fingertip(self, position: VecLike) -> None:
         """Where the simulated user's hand takes the finger, m."""
+        self.hand_held = True
         self.loop.set_target(position)
         if self.view.target is not None:
             self.view.target.position = (float(position[0]), float(position[1]), float(position[2]))
 
     def resume_script(self) -> None:
         """Give the simulated hand back to its script after a drag."""
+        self.hand_held = False
         self.loop.release_hand()
+
+    def set_arrow_scale(self, m_per_n: float) -> None:
+        """Draw forces ``m_per_n`` metres per newton in every browser."""
+        with self.lock:
+            self.view.set_arrow_scale(m_per_n)
+        self.sync_widgets()
+
+    def back_to_the_scene(self) -> None:
+        """Undo the tour: the scene's own base, limits, hardware, strategy and forces, the hand
+        given back to its script (or the finger put back at the start), the default view."""
+        geometry, limits, hardware, strategy, source, typed, force_set = self._own
+        with self.lock:
+            self.scene.geometry, self.scene.strategy = geometry, strategy
+            self.scene.hardware, self.scene.limits = hardware, limits
+            self.force_source, self.typed_force, self.show_force_set = (
+                source,
+                typed.copy(),
+                force_set,
+            )
+            self.view.set_geometry(geometry)
+            self.view.show_force_set(force_set)
+            self.tour_step = 0
+        self.loop.send(SetGeometry(geometry))
+        self.loop.send(SetLimits(limits, hardware))
+        self.loop.send(SetStrategy(strategy))
+        start = (float(self.scene.start[0]), float(self.scene.start[1]), float(self.scene.start[2]))
+        self.loop.send(PlaceFinger(start))
+        self.loop.set_target(start)
+        if self.script in ("push", "palpate"):
+            self.resume_script()
+        self.hand_held = False
+        if self.view.target is not None:
+            self.view.target.position = start
+        self.sync_widgets()
+        self.look_everywhere(self.view.default_view)
+
+    def tour_caption(self) -> str:
+        """What the tour's current step shows and why (the scene's caption before it starts)."""
+        k = self.tour_step
+        if k == 0:
+            return self.scene.caption or (
+                "A guided tour of the paper's three examples at L = (0.4, 0.6, 1.0) m: press "
+                "Example 1, 2, 3; Back to the scene restores this scene's own settings."
+            )
+        g = self.scene.geometry
+        pose = forward_kinematics(g, PAPER_POSE_LENGTHS)
+        force = PAPER_FORCES[k - 1]
+        check = check_force(g, pose, force)  # the paper's test: tensions > 0
+        t = ", ".join(f"{v:+.3f}" for v in check.tensions)
+        head = (
+            f"**Example {k}**: P = ({pose[0]:.3f}, {pose[1]:.3f}, {pose[2]:.3f}) m, "
+            f"F = ({force[0]:g}, {force[1]:g}, {force[2]:g}) N, T = ({t}) N. "
+        )
+        if not check.L > 0:
+            why = (
+                f"L = {check.L:+.3f} m < 0: F points away from the base, its line meets "
+                "y = 0 behind the fingertip; cables only pull towards the base, so no "
+                "tensions render it."
+            )
+        elif not check.projection_feasible:
+            why = (
+                f"Its line meets y = 0 at P_int = ({check.x0:+.3f}, 0, {check.z0:+.3f}) m, "
+                "outside the base triangle (the red point): a cable would have to push."
+            )
+        else:
+            why = (
+                f"Its line meets y = 0 at P_int = ({check.x0:+.3f}, 0, {check.z0:+.3f}) m, "
+                "inside the base triangle (the green point): all three cables pull."
+            )
+            weakest = float(min(check.tensions))
+            if weakest < 0.22:
+                why += (
+                    f" With the experiment's t_min = 0.22 N it would still fail: a cable "
+                    f"would carry only {weakest:.3f} N."
+                )
+        return head + why
+
+    def look_everywhere(self, view: View) -> None:
+        """Frame every browser's camera on a preset view (the tour does, for the class)."""
+        for panel in self._all_panels():
+            if isinstance(panel, ViewPanel):
+                panel.look(view)
 
     def set_force(
         self,
@@ -236,7 +337,9 @@ class TchiApp:
         with self.lock:
             self.force_source = "typed"
             self.typed_force = np.array(PAPER_FORCES[k - 1])
+            self.tour_step = k
         self.sync_widgets()
+        self.look_everywhere("Device")
 
     def compute_workspace(
         self,
@@ -277,9 +380,34 @@ class TchiApp:
                 self.server.scene.add_point_cloud(
                     "/tchi/workspace", points, colours, point_size=0.008
                 )
+                d = direction / np.linalg.norm(direction)
+                where = f"at y = {y:g} m for a force along ({d[0]:+.2f}, {d[1]:+.2f}, {d[2]:+.2f})"
+                if quantity == "feasible":
+                    self.workspace_legend = (
+                        f"Slice {where}: **red** where some force along it can be rendered "
+                        "within the limits, **blue** where none can."
+                    )
+                else:
+                    unit = {
+                        "largest force": " N",
+                        "inscribed radius": " N",
+                        "condition number": " (log10)",
+                    }[quantity]
+                    self.workspace_legend = (
+                        f"Slice {where}: {quantity} from **blue** {lo:.3g}{unit} to **red** "
+                        f"{hi:.3g}{unit}."
+                    )
+            self.sync_widgets()
             done(f"{quantity} at y = {y:g} m: from {lo:.3g} to {hi:.3g}")
 
         self._workers.submit(self._guarded, work)
+
+    def clear_workspace(self) -> None:
+        """Remove the workspace slice and its legend."""
+        with self.lock:
+            self.server.scene.remove_by_name("/tchi/workspace")
+            self.workspace_legend = ""
+        self.sync_widgets()
 
     def _guarded(self, work: Callable[[], None]) -> None:
         """Run background work; an error is printed once, and the app keeps serving."""
@@ -439,4 +567,5 @@ class TchiApp:
             )
             event.target.position = tuple(self.loop.target)  # put the gizmo back
             return
+        self.hand_held = True
         self.loop.set_target(event.target.position)

@@ -9,17 +9,20 @@ Node names (tests and scripts rely on them):
 ``/tchi/target``          (simulated devices) the user's hand: drag it to move the finger
 ``/tchi/tetrahedron``     translucent B1B2B3P: the forces the cables can make point into it
 ``/tchi/force/desired``   desired force (orange) and ``/tchi/force/rendered`` rendered force
-                          (green), at `FORCE_SCALE_M_PER_N`
+                          (green), `ARROW_M_PER_N` by default (the arrow-scale control)
 ``/tchi/projection``      the line from P along the desired force to the plane y = 0 and the
                           point P_int, green inside the base triangle, red outside (Figs. 4-5)
 ``/tchi/force_set``       the available force parallelepiped at P, scaled, with its inscribed ball
 ``/scene/<name>``         the objects (``/scene/back``, ``/scene/spine``, walls, user meshes);
-                          ``/scene/regions`` the compliance regions (hidden unless shown)
+                          ``/scene/regions`` the compliance regions (hidden unless shown);
+                          ``/scene/labels`` landmarks and the 12 candidate sites (a toggle);
+                          ``/scene/orientation`` the patient's head, feet, left and right
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import viser
@@ -27,18 +30,38 @@ import viser
 from tchi_web.core import ForceCheck, ForceSet, Geometry, TensionLimits
 from tchi_web.haptics.scene import Scene
 
-__all__ = ["FORCE_SCALE_M_PER_N", "Display", "SceneView"]
+__all__ = ["ARROW_M_PER_N", "VIEWS", "CameraPose", "Display", "SceneView", "View", "camera_pose"]
 
-FORCE_SCALE_M_PER_N = 0.02
-"""Forces are drawn 2 cm per newton."""
+ARROW_M_PER_N = 0.04
+"""Forces are drawn 4 cm per newton by default (the arrow-scale control changes it): 1 N is then
+about 35 px long in the back's Student view and 20 px in a paper example's Device view."""
+DEMO_ARROW_M_PER_N = 0.1
+"""On the paper's demos (a whole device seen from further away, forces of about 1 N) forces are
+drawn 10 cm per newton."""
+FORCE_SET_M_PER_N = 0.02
+"""The available force set (up to tens of newtons) is drawn 2 cm per newton."""
+CABLE_PX = 5.0
+"""Cables are drawn this many pixels thick, whatever the distance."""
+BASE_PX = 7.0
+PROJECTION_PX = 3.0
+FINGERTIP_M = 0.009
+"""Radius of the thimble at the fingertip, m (a fingertip is about 16 mm across)."""
+DEMO_FINGERTIP_M = 0.016
+"""On scenes without the back (the paper's demos, seen whole from further away) it is drawn
+larger, so that it stays at least 12 px across."""
+PANEL_PX = 400
+"""Width of the GUI panel over the right of the canvas, px: views frame their subject left of it."""
+VIEWS = ("Student", "Device", "Top", "Close-up")
+View = Literal["Student", "Device", "Top", "Close-up"]
 
 BLUE = (30, 70, 200)
 ORANGE = (255, 140, 0)
 GREEN = (20, 170, 60)
 RED = (220, 30, 30)
-GREY = (150, 150, 150)
+GREY = (115, 115, 115)
 MAGENTA = (220, 0, 220)
-SKIN = (200, 140, 112)
+SKIN = (214, 158, 128)
+SITE = (40, 40, 40)
 BONE = (238, 232, 214)
 ROLE_COLOURS = {"skin": SKIN, "inner": BONE, "surface": (170, 190, 210), "wall": (160, 170, 200)}
 """Colours of the objects' drawables by role (`tchi_web.haptics.objects.Drawable`)."""
@@ -56,6 +79,16 @@ class Display:
     force_set: ForceSet | None
 
 
+def tension_bar(limits: TensionLimits, width_px: int = 300, height_px: int = 16) -> np.ndarray:
+    """The cables' colour legend as an image, (height, width, 3) uint8: a grey block (a cable at
+    t_min, slack), the blue-to-red ramp from t_min to t_max, a magenta block (at t_max,
+    saturated) -- the colours of `tension_colour`."""
+    end = width_px // 8
+    inner = np.linspace(limits.t_min, limits.t_max, width_px - 2 * end + 2)[1:-1]
+    row = [GREY] * end + [tension_colour(float(t), limits) for t in inner] + [MAGENTA] * end
+    return np.repeat(np.array(row, dtype=np.uint8)[None, :, :], height_px, axis=0)
+
+
 def tension_colour(t: float, limits: TensionLimits) -> tuple[int, int, int]:
     """Blue at t_min to red at t_max; grey when slack at t_min, magenta when saturated."""
     span = limits.t_max - limits.t_min
@@ -65,6 +98,107 @@ def tension_colour(t: float, limits: TensionLimits) -> tuple[int, int, int]:
         return MAGENTA
     s = (t - limits.t_min) / span
     return (int(40 + 215 * s), int(90 * (1 - s)), int(230 * (1 - s)))
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """Where a browser's camera is: position and look-at point (m), up direction, vertical
+    field of view (rad)."""
+
+    position: np.ndarray
+    look_at: np.ndarray
+    up: np.ndarray
+    fov: float
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return v / np.linalg.norm(v)
+
+
+def _facing(direction) -> tuple[float, float, float, float]:
+    """The wxyz rotation taking a directional light's default direction (-z) to ``direction``."""
+    d = _unit(direction)
+    z = np.array([0.0, 0.0, -1.0])
+    axis = np.cross(z, d)
+    s, c = np.linalg.norm(axis), float(np.dot(z, d))
+    if s < 1e-9:
+        return (1.0, 0.0, 0.0, 0.0) if c > 0 else (0.0, 1.0, 0.0, 0.0)
+    half = np.arctan2(s, c) / 2
+    a = axis / s * np.sin(half)
+    return (float(np.cos(half)), float(a[0]), float(a[1]), float(a[2]))
+
+
+def frame_points(
+    points: np.ndarray,
+    forward,
+    up,
+    *,
+    width_px: int = 1280,
+    height_px: int = 800,
+    fov: float = np.radians(50.0),
+    panel_px: int = PANEL_PX,
+    margin: float = 1.12,
+) -> CameraPose:
+    """A camera looking along ``forward`` that shows every point, centred in the canvas left of
+    the GUI panel.
+
+    Args:
+        points: (N, 3) what must be seen, m. forward, up: view and screen-up directions.
+        width_px, height_px: the canvas; panel_px: the panel over its right side.
+    """
+    f = _unit(forward)
+    u = _unit(np.asarray(up, float) - np.dot(up, f) * f)
+    r = np.cross(f, u)
+    rel = points - points.mean(axis=0)
+    x, y, z = rel @ r, rel @ u, rel @ f
+    centre = points.mean(axis=0) + r * (x.max() + x.min()) / 2 + u * (y.max() + y.min()) / 2
+    half_x, half_y = (x.max() - x.min()) / 2, (y.max() - y.min()) / 2
+    tan_v = np.tan(fov / 2)
+    aspect = width_px / height_px
+    visible = (width_px - panel_px) / width_px
+    distance = margin * max(half_y / tan_v, half_x / (tan_v * aspect * visible), 0.05)
+    distance += (z.max() - z.min()) / 2
+    # Shift the camera right so that the centre appears in the middle of the visible part.
+    look_at = centre + r * (panel_px / width_px) * distance * aspect * tan_v
+    return CameraPose(look_at - f * distance, look_at, u, fov)
+
+
+def camera_pose(
+    view: View, scene: Scene, fingertip: np.ndarray, *, width_px: int = 1280, height_px: int = 800
+) -> CameraPose:
+    """The preset ``view`` of a scene, framed for a canvas of this size (see `VIEWS`).
+
+    ``Student``: the back as a student standing at the patient's right side sees it, skin
+    towards the camera, head up, the hand in view. ``Device``: the whole base triangle, the
+    cables and the tetrahedron in a three-quarter view. ``Top``: straight down the base's
+    normal. ``Close-up``: the fingertip and the skin around it.
+    """
+    g = scene.geometry
+    base = g.base_points
+    head = _unit(base[0] - base[2])  # the back's spine runs parallel to B1B3, head towards B1
+    objects = [np.asarray(d.vertices)[::97] for o in scene.objects for d in o.drawables(g)]
+    things = np.vstack([base, fingertip[None, :], *objects])
+    size = dict(width_px=width_px, height_px=height_px)
+    if view == "Student" and scene.anatomy is not None:
+        torso = scene.anatomy.torso.mesh.vertices
+        left = _unit(
+            np.asarray(scene.anatomy.sites["T6 left"]["skin"])
+            - scene.anatomy.sites["T6 right"]["skin"]
+        )
+        # From beside the table at the patient's left, looking down onto the back at 40 degrees.
+        forward = _unit(np.array([0.0, 1.0, 0.0]) - 0.85 * left)
+        return frame_points(np.vstack([torso[::7], fingertip[None, :]]), forward, head, **size)
+    if view == "Close-up":
+        box = fingertip + 0.07 * np.array(
+            [[s, t, q] for s in (-1, 1) for t in (-1, 1) for q in (-1, 1)]
+        )
+        forward = _unit(np.array([0.0, 1.0, 0.0]) + 0.5 * np.cross(head, [0.0, 1.0, 0.0]))
+        return frame_points(box, forward, head, margin=1.0, **size)
+    if view == "Top":
+        return frame_points(things, (0.0, 1.0, 0.0), head, **size)
+    # Device (also Student on a scene without the back): a three-quarter view with depth.
+    return frame_points(things, (-0.55, 0.62, -0.55), (0.0, -1.0, 0.0), **size)
 
 
 _BOX_EDGES = [(a, b) for a in range(8) for b in range(8) if a < b and bin(a ^ b).count("1") == 1]
@@ -81,6 +215,8 @@ class SceneView:
         draggable: bool,
         show_force_set: bool = True,
     ):
+        self.arrow_m_per_n = ARROW_M_PER_N if scene.anatomy is not None else DEMO_ARROW_M_PER_N
+        self.default_view: View = "Student" if scene.anatomy is not None else "Device"
         self.server = server
         self.scene_api = server.scene
         self.scene = scene
@@ -89,21 +225,33 @@ class SceneView:
         api = self.scene_api
         # The base is up: a TCHI above a patient lying prone, the back facing the base.
         api.set_up_direction("-y")
-        g = scene.geometry
-        # The camera frames the whole base triangle left of the GUI panel, whatever its size,
-        # looking up at it from below the patient's right side.
-        centre = np.array([-0.62 * g.lx, 0.2, -0.28 * g.lz])
-        size = max(g.lx, g.lz) / 1.2
-        server.initial_camera.look_at = tuple(centre)
-        server.initial_camera.position = tuple(centre + size * np.array([0.75, -0.95, 0.75]))
+        pose = camera_pose(self.default_view, scene, np.asarray(scene.start, dtype=float))
+        camera = server.initial_camera
+        camera.position, camera.look_at = tuple(pose.position), tuple(pose.look_at)
+        camera.up, camera.fov = tuple(pose.up), pose.fov
+        # Soft ambient light, and a light raking across the back from the head's side so that
+        # the relief of the skin (muscles, scapulae, the spinal groove) shows.
+        api.configure_environment_map(environment_intensity=0.35)
+        head = _unit(scene.geometry.base_points[0] - scene.geometry.base_points[2])
+        api.add_light_directional(
+            "/lights/raking",
+            intensity=2.2,
+            wxyz=_facing(-(head + np.array([0.0, 0.45, 0.0]))),
+        )
         self._draw_objects()
+        self._draw_labels()
         self._draw_base(scene.geometry)
         p = scene.start
+        radius = FINGERTIP_M if scene.anatomy is not None else DEMO_FINGERTIP_M
         self.fingertip = api.add_icosphere(
-            "/tchi/fingertip", radius=0.008, color=(255, 200, 40), position=p
+            "/tchi/fingertip", radius=radius, color=(255, 200, 40), position=p
         )
         self.cables = api.add_line_segments(
-            "/tchi/cables", self._cable_points(p), np.array([[GREY] * 2] * 3), thickness=0.004
+            "/tchi/cables",
+            self._cable_points(p),
+            np.array([[GREY] * 2] * 3),
+            thickness=CABLE_PX,
+            thickness_units="screen",
         )
         self.tetrahedron = api.add_mesh_simple(
             "/tchi/tetrahedron",
@@ -121,21 +269,25 @@ class SceneView:
             "/tchi/force/desired",
             zero,
             ORANGE,
-            shaft_radius=0.003,
-            head_radius=0.008,
-            head_length=0.02,
+            shaft_radius=0.0035,
+            head_radius=0.009,
+            head_length=0.018,
         )
         self.rendered = api.add_arrows(
             "/tchi/force/rendered",
             zero,
             GREEN,
-            shaft_radius=0.003,
-            head_radius=0.008,
-            head_length=0.02,
+            shaft_radius=0.0025,
+            head_radius=0.007,
+            head_length=0.015,
         )
         api.add_frame("/tchi/projection", show_axes=False)
         self.projection_line = api.add_line_segments(
-            "/tchi/projection/line", zero, np.array([[RED, RED]]), thickness=0.002
+            "/tchi/projection/line",
+            zero,
+            np.array([[RED, RED]]),
+            thickness=PROJECTION_PX,
+            thickness_units="screen",
         )
         self.projection_point = api.add_icosphere(
             "/tchi/projection/point", radius=0.01, color=RED, position=(p[0], 0.0, p[2])
@@ -145,7 +297,8 @@ class SceneView:
             "/tchi/force_set/edges",
             np.repeat(zero, len(_BOX_EDGES), axis=0),
             np.array([[(90, 90, 220)] * 2] * len(_BOX_EDGES)),
-            thickness=0.0015,
+            thickness=2.0,
+            thickness_units="screen",
         )
         self.force_set_ball = api.add_icosphere(
             "/tchi/force_set/ball", radius=0.001, color=(90, 200, 255), opacity=0.35
@@ -161,7 +314,11 @@ class SceneView:
     def _draw_base(self, g: Geometry) -> None:
         api = self.scene_api
         self.base = api.add_line_segments(
-            "/tchi/base", self._base_points(g), np.array([[BLUE] * 2] * 3), thickness=0.012
+            "/tchi/base",
+            self._base_points(g),
+            np.array([[BLUE] * 2] * 3),
+            thickness=BASE_PX,
+            thickness_units="screen",
         )
         self.labels = [
             api.add_label(f"/tchi/base/B{i + 1}", f"B{i + 1}", position=tuple(point))
@@ -212,6 +369,46 @@ class SceneView:
                     position=region.centre,
                 )
 
+    def _draw_labels(self) -> None:
+        """Landmarks, the 12 candidate sites and the patient's orientation (a toggle)."""
+        api, anatomy = self.scene_api, self.scene.anatomy
+        self.labels_root = None
+        if anatomy is None:
+            return
+        self.labels_root = api.add_frame("/scene/labels", show_axes=False)
+        for name, mark in anatomy.landmarks.items():
+            at = np.asarray(mark["skin"]) + 0.012 * np.asarray(mark["normal"])
+            api.add_label(f"/scene/labels/{name}", name, position=tuple(at), anchor="center-center")
+        for name, site in anatomy.sites.items():
+            key, (level, side) = name.replace(" ", "_"), name.split()
+            skin, normal = np.asarray(site["skin"]), np.asarray(site["normal"])
+            lateral = _unit(skin - np.asarray(anatomy.landmarks[level]["skin"]))
+            at = skin + 0.004 * normal
+            api.add_icosphere(f"/scene/labels/sites/{key}", radius=0.005, color=SITE, position=at)
+            api.add_label(  # beside its dot, away from the midline's labels
+                f"/scene/labels/sites/{key}/label",
+                f"{level} {side[0].upper()}",
+                position=tuple(0.012 * lateral),
+                anchor="center-right" if side == "left" else "center-left",
+            )
+        words = {
+            "head": "HEAD",
+            "feet": "FEET",
+            "left": "patient's LEFT",
+            "right": "patient's RIGHT",
+        }
+        for key, point in anatomy.torso.marks.items():
+            api.add_label(f"/scene/orientation/{key}", words[key], position=tuple(point))
+
+    def show_labels(self, shown: bool) -> None:
+        """Show or hide the landmark and site labels."""
+        if self.labels_root is not None:
+            self.labels_root.visible = shown
+
+    def set_arrow_scale(self, m_per_n: float) -> None:
+        """Draw forces ``m_per_n`` metres per newton."""
+        self.arrow_m_per_n = float(m_per_n)
+
     def show_force_set(self, shown: bool) -> None:
         """Show or hide the available force set."""
         self.force_set_edges.visible = self.force_set_ball.visible = shown
@@ -236,7 +433,7 @@ class SceneView:
         Only what changed is sent: colours and hidden nodes cost nothing while they stay put.
         """
         p, limits = d.position, self.scene.limits
-        s = FORCE_SCALE_M_PER_N
+        s = self.arrow_m_per_n
         self.fingertip.position = p
         self.cables.points = self._cable_points(p)
         colours = np.array([[tension_colour(t, limits)] * 2 for t in d.tensions], dtype=np.uint8)
@@ -258,7 +455,8 @@ class SceneView:
                 self.projection_line.colors = np.array([[colour, colour]])
                 self.projection_point.color = colour
         if d.force_set is not None and self.force_set_edges.visible:
-            v = p + s * d.force_set.vertices
+            k = FORCE_SET_M_PER_N
+            v = p + k * d.force_set.vertices
             self.force_set_edges.points = np.array([[v[a], v[b]] for a, b in _BOX_EDGES])
-            self.force_set_ball.position = p + s * d.force_set.centre
-            self.force_set_ball.radius = max(s * d.force_set.inscribed_radius, 1e-4)
+            self.force_set_ball.position = p + k * d.force_set.centre
+            self.force_set_ball.radius = max(k * d.force_set.inscribed_radius, 1e-4)

@@ -7,7 +7,8 @@ spinous process whose tip lies 6.6-8.7 mm under the skin (the default parameters
 is 0.46 m by default.
 
 Body frame: ``s`` runs down the spine from C7 (s = 0) to L5, ``w`` across (w > 0 is the
-patient's left), and depth points into the body. In the device frame the depth axis is +y, so
+patient's right: with depth pointing from the back into the body, the patient's left is
+depth x s), and depth points into the body. In the device frame the depth axis is +y, so
 the skin faces the base (outward normal about -y), and the spine runs parallel to the base
 edge B1B3, the back centred on the incentre of triangle B1B2B3 and wholly inside its projection.
 
@@ -23,15 +24,26 @@ import argparse
 import json
 import math
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
-__all__ = ["LEVELS", "Anatomy", "BackParameters", "generate_back", "load_back", "write_back"]
+__all__ = [
+    "LEVELS",
+    "Anatomy",
+    "BackParameters",
+    "Torso",
+    "display_torso",
+    "generate_back",
+    "load_back",
+    "write_back",
+]
 
 LEVELS = ("C7", *(f"T{i}" for i in range(1, 13)), *(f"L{i}" for i in range(1, 6)))
-ASSETS = Path(__file__).resolve().parents[2] / "assets"
+ASSETS = Path(__file__).resolve().parents[1] / "assets"
+"""The folder of the bundled anatomy files: package data (in a checkout, a link to ``assets/``)."""
 CANDIDATE_LEVELS = ("T2", "T4", "T6", "T8", "T10", "T12")
 
 
@@ -96,6 +108,26 @@ class Anatomy:
     sites: dict[str, dict[str, list[float]]]
     parameters: BackParameters
 
+    @cached_property
+    def torso(self) -> Torso:
+        """The whole torso as drawn (see `display_torso`), made from the parameters."""
+        return display_torso(self.parameters)
+
+
+@dataclass(frozen=True)
+class Torso:
+    """The back as a person sees it: a display mesh and where to put orientation marks.
+
+    Attributes:
+        mesh: the torso from the neck base to the top of the buttocks, outward normals towards
+            the base (about 40,000 triangles: light enough for software WebGL).
+        marks: device-frame points (m) just off the skin for the labels "head", "feet",
+            "left" and "right" (the patient's).
+    """
+
+    mesh: trimesh.Trimesh
+    marks: dict[str, np.ndarray]
+
 
 class _Frame:
     """Body frame (s, w, depth) -> device frame."""
@@ -149,6 +181,87 @@ def _skin_bulge(p: BackParameters, s, w, levels: np.ndarray):
     groove = -0.003 * _gauss(w, 0.0, 0.014)
     bumps = sum(0.0012 * _gauss(s, sk + 0.004, 0.007) for sk in levels) * _gauss(w, 0.0, 0.009)
     return sagittal + torso + paraspinal + scapulae + groove + bumps
+
+
+def _smoothstep(edge0: float, edge1, x) -> np.ndarray:
+    t = np.clip((np.asarray(x, float) - edge0) / (np.asarray(edge1, float) - edge0), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def _patch_half_width(p: BackParameters, s) -> np.ndarray:
+    """Half the width of the touchable skin patch at ``s``, m (see `generate_back`)."""
+    return (
+        p.width
+        / 2
+        * (1.0 - (1.0 - p.waist) * _gauss(s, 0.8 * p.spine_length, 0.16 * p.spine_length))
+    )
+
+
+def _torso_half_width(p: BackParameters, s) -> np.ndarray:
+    """The silhouette: half the torso's width at ``s`` (neck, shoulders, waist, hips), m."""
+    L = p.spine_length
+    knots_s = np.array(
+        [-0.19, -0.13, -0.07, -0.02, 0.06, 0.14, 0.26, 0.8 * L, 1.1 * L, 1.22 * L, 1.4 * L]
+    )
+    knots_w = np.array(
+        [0.060, 0.075, 0.170, 0.215, 0.215, 0.195, 0.172, 0.150, 0.178, 0.182, 0.176]
+    )
+    return np.interp(np.asarray(s, float), knots_s, knots_w)
+
+
+def display_torso(p: BackParameters, step: float = 0.004, across: int = 110) -> Torso:
+    """The torso a medical student recognises, for drawing only (the haptic skin is unchanged).
+
+    Inside the touchable patch its surface is the skin's own (`_skin_bulge`), so the finger
+    meets what is drawn; outside it the torso goes on to its silhouette: the neck base, the
+    shoulders falling away over the trapezius, the flanks rolling round with the lower ribs'
+    contour, the waist, the iliac crests and the top of the buttocks.
+
+    Args:
+        step: spacing down the back, m; across: vertices across each row.
+    """
+    frame, levels, L = _Frame(p), _level_positions(p), p.spine_length
+    s_axis = np.arange(-0.19, 1.4 * L + 1e-9, step)
+    t_axis = np.linspace(-1.0, 1.0, across)
+    S, T = np.meshgrid(s_axis, t_axis, indexing="ij")
+    half = _torso_half_width(p, S)
+    W = T * half
+    patch = _patch_half_width(p, S)
+    aw = np.abs(W)
+    # Outside the patch only: the flanks roll away round the silhouette ...
+    side = _smoothstep(0.0, half - patch + 1e-9, aw - patch) ** 1.6
+    flank = -0.075 * side
+    # ... the shoulders fall away above the patch, less at the neck ...
+    top = _smoothstep(-p.skin_above, -0.19, S) ** 1.4 * (0.05 + 0.05 * _smoothstep(0.05, 0.2, aw))
+    # ... the lower ribs' contour on the flanks, the iliac crests and the buttocks below it.
+    ribs = 0.0016 * np.sin((S - 0.02 * aw / 0.2) * 2 * np.pi / 0.045) * _gauss(S, 0.2, 0.14)
+    ribs = ribs * _smoothstep(0.0, 0.03, aw - patch)
+    below = _smoothstep(L + p.skin_below, L + p.skin_below + 0.03, S)
+    crests = 0.006 * _gauss(aw, 0.11, 0.03) * _gauss(S, 1.16 * L, 0.035)
+    buttocks = 0.03 * _smoothstep(1.2 * L, 1.4 * L, S) * _gauss(aw, 0.07, 0.07)
+    outside = flank - top + ribs + below * (crests + buttocks - 0.01 * _gauss(W, 0.0, 0.012))
+    height = _skin_bulge(p, S, W, levels) + outside
+    vertices = frame.to_device(S, W, -height).reshape(-1, 3)
+    ns, nw = S.shape
+    idx = np.arange(ns * nw).reshape(ns, nw)
+    a, b = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
+    c, d = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    if mesh.face_normals[:, 1].mean() > 0:  # outward is towards the base, -y
+        mesh = trimesh.Trimesh(vertices, faces[:, ::-1], process=False)
+
+    def mark(s_m: float, w_m: float, lift: float = 0.03) -> np.ndarray:
+        h = float(_skin_bulge(p, s_m, w_m, levels))
+        return frame.to_device(s_m, w_m, -h - lift)
+
+    marks = {
+        "head": mark(-0.19, 0.0),
+        "feet": mark(1.4 * L, 0.0),
+        "right": mark(0.3 * L, float(_torso_half_width(p, 0.3 * L)) + 0.02, 0.08),
+        "left": mark(0.3 * L, -float(_torso_half_width(p, 0.3 * L)) - 0.02, 0.08),
+    }
+    return Torso(mesh, marks)
 
 
 def _skin_point(p, frame, s, w, levels):
@@ -277,7 +390,7 @@ def generate_back(parameters: BackParameters | None = None) -> Anatomy:
     sites = {}
     for label in CANDIDATE_LEVELS:
         s_k = landmarks[label]["s"]
-        for side, sign in (("left", 1.0), ("right", -1.0)):
+        for side, sign in (("left", -1.0), ("right", 1.0)):
             w_site = sign * p.paraspinal_offset * 0.75
             sites[f"{label} {side}"] = {
                 "skin": _skin_point(p, frame, s_k, w_site, levels).tolist(),

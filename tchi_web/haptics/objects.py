@@ -347,9 +347,11 @@ class BackObject(_MeshBacked):
         return cls(name, renderer, anatomy)
 
     def drawables(self, geometry: Geometry) -> list[Drawable]:
-        skin, spine = self.anatomy.skin, self.anatomy.spine
+        """The whole torso as a person sees it (the touched skin patch is part of it, drawn
+        from the same surface), and the spine under it."""
+        torso, spine = self.anatomy.torso.mesh, self.anatomy.spine
         return [
-            Drawable(self.name, skin.vertices, skin.faces, "skin"),
+            Drawable(self.name, torso.vertices, torso.faces, "skin"),
             Drawable("spine", spine.vertices, spine.faces, "inner"),
         ]
 

@@ -59,8 +59,8 @@ __all__ = [
     "load_scene",
 ]
 
-SCENES = Path(__file__).resolve().parents[2] / "scenes"
-"""The folder of the bundled scene files."""
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+"""The folder of the bundled scene files: package data (in a checkout, a link to ``scenes/``)."""
 DEFAULT_START_M = (-0.3, 0.25, -0.3)
 """The fingertip's start when a scene gives none, m."""
 
