@@ -101,7 +101,9 @@ def test_left_and_right_are_the_patients(back):
     for level in ("T2", "T4", "T6", "T8", "T10", "T12"):
         into = -np.array(back.landmarks[level]["normal"])
         left = np.cross(into, down)
-        across = np.array(back.sites[f"{level} left"]["skin"]) - back.sites[f"{level} right"]["skin"]
+        across = (
+            np.array(back.sites[f"{level} left"]["skin"]) - back.sites[f"{level} right"]["skin"]
+        )
         assert np.dot(across, left) > 0.9 * np.linalg.norm(across) * np.linalg.norm(left)
     marks = back.torso.marks
     assert np.dot(marks["left"] - marks["right"], left) > 0

@@ -99,9 +99,11 @@ def input_for(page, label):
 
 
 def unlock(page):
-    input_for(page, "Instructor token").fill(TOKEN)
-    page.get_by_role("button", name="Unlock instructor controls").click()
-    page.get_by_text("Instructor: controls unlocked.").wait_for(timeout=30000)
+    # Generous waits: two pages drawing the back in software WebGL share two cores with the
+    # server and the servo loop.
+    input_for(page, "Instructor token").fill(TOKEN, timeout=60000)
+    page.get_by_role("button", name="Unlock instructor controls").click(timeout=60000)
+    page.get_by_text("Instructor: controls unlocked.").wait_for(timeout=60000)
 
 
 def test_page_connects_and_shows_every_node(browser, app):
@@ -225,7 +227,7 @@ def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_ov
         assert travel > 0.01  # the finger moves between sites
         assert any(touch and force > 0.5 for _, touch, force in seen)  # and presses the skin
         page = open_page(browser, live.url)
-        assert page.get_by_text("simulated student").is_visible()
+        page.get_by_text("simulated student").wait_for(timeout=30000)
         SHOTS.mkdir(parents=True, exist_ok=True)
         page.wait_for_timeout(4000)  # the client fades the scene in
         page.screenshot(path=str(SHOTS / "app_live.png"))

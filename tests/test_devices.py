@@ -442,9 +442,11 @@ def test_paper_figure_7_reproduced(cli, tmp_path):
     np.testing.assert_array_equal(touching, col["y"] > wall_y)
     assert touching.any() and not touching[:1000].any()
     depth = col["y"][touching] - wall_y
-    vy = np.gradient(col["y"], col["t"])[touching]
+    # The velocity the pipeline sees: the backward difference between ticks (whatever their
+    # spacing on a loaded machine).
+    vy = (np.diff(col["y"]) / np.diff(col["t"]))[touching[1:]]
     ramp = np.minimum(c1 * depth + c2 * depth**2, cap)
-    np.testing.assert_allclose(-col["fd_y"][touching], ramp + damping * vy, atol=0.02)
+    np.testing.assert_allclose(-col["fd_y"][touching], ramp + damping * vy, atol=1e-6)
     assert np.abs(col["fd_x"]).max() == 0.0 and np.abs(col["fd_z"]).max() == 0.0
     assert col["fr_y"][touching].min() < -0.95 * cap  # "the y force increases greatly"
     # The rendered force is what the tensions make: F = A T (eq. 8), at every row.

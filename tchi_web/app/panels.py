@@ -58,6 +58,8 @@ QUANTITIES = ("feasible", "largest force", "inscribed radius", "condition number
 VERDICT_HOLD_S = 3.0
 """Between touches the force read-out shows the last contact's verdict for this long, s."""
 ARROW_SCALES_M_PER_N = (0.01, 0.02, 0.04, 0.06, 0.1)
+PARALLEL_L_M = 1e3
+"""Beyond this |L| (m) the read-out says the force runs parallel to the base plane."""
 TIMING_WINDOW_S = 2.0
 """The loop panel's timing figures cover the last this many seconds."""
 PLOT_COLOURS = ("#d62728", "#2ca02c", "#1f77b4")
@@ -111,10 +113,12 @@ class Frame:
                 f"{limits.t_min:.2f} N <= t <= t_max {limits.t_max:.2f} N)"
             )
         lines.append(f"Paper's projection test, eq. 20: {paper}{note}")
-        if np.isfinite(check.L):
+        if np.isfinite(check.L) and abs(check.L) < PARALLEL_L_M:
             lines.append(
                 f"L = {check.L:+.3f} m, x0 = {check.x0:+.3f} m, z0 = {check.z0:+.3f} m (eqs. 16-17)"
             )
+        else:
+            lines.append("L: the force is parallel to the base plane, its line never meets y = 0")
         for i, t in enumerate(check.tensions, start=1):
             ok = limits.t_min <= t <= limits.t_max
             lines.append(f"t{i} = {t:+.3f} N {'pass' if ok else 'FAIL'}")
@@ -351,8 +355,7 @@ class ForcePanel(Panel):
     def sync(self) -> None:
         app = self.app
         self.source.value = app.force_source
-        t = app.typed_force
-        self.typed.value = (float(t[0]), float(t[1]), float(t[2]))
+        self.typed.value = _mm(app.typed_force)
         self.strategy.value = app.scene.strategy
         self.force_set.value = app.show_force_set
 
@@ -392,8 +395,7 @@ class ExamplesPanel(Panel):
 class PlotsPanel(Panel):
     """The paper's Figure 7 panels, live: position, rendered force and tensions."""
 
-    title = "Plots (last 5 s)"
-    expanded = False
+    title = "Plots (last 5 s)"  # open: a chart laid out in a closed folder stays empty
     SERIES: ClassVar[tuple[tuple[str, tuple[str, str, str]], ...]] = (
         ("Fingertip position (m)", ("x", "y", "z")),
         ("Rendered force (N)", ("fx", "fy", "fz")),
@@ -401,43 +403,40 @@ class PlotsPanel(Panel):
     )
 
     def add(self, gui: viser.GuiApi) -> None:
-        self.plots = []
+        self.plots, self.now = [], []
         for title, labels in self.SERIES:
-            data = tuple(np.zeros(2) for _ in range(4))
+            series = (
+                viser.uplot.Series(label="t (s)"),
+                *(
+                    viser.uplot.Series(label=label, stroke=colour, width=2)
+                    for label, colour in zip(labels, PLOT_COLOURS, strict=True)
+                ),
+            )
             self.plots.append(
                 gui.add_uplot(
-                    data,
-                    self._series(labels, None),
+                    tuple(np.zeros(2) for _ in range(4)),
+                    series,
                     title=title,
                     aspect=1.6,
-                    scales={"x": {"time": False}},
-                    axes=({"label": "t (s), 0 = now"}, {"size": 52}),
+                    scales={"x": {"time": False}},  # seconds, not dates
+                    axes=({"label": "t (s), 0 = now"}, {}),
+                    legend={"live": False},
                 )
             )
-
-    @staticmethod
-    def _series(labels: tuple[str, str, str], now) -> tuple:
-        """The series, each label with its current value (uPlot shows "--" off the cursor)."""
-        return (
-            viser.uplot.Series(label="t (s)"),
-            *(
-                viser.uplot.Series(
-                    label=label if now is None else f"{label} {now[k]:+.3f}",
-                    stroke=colour,
-                    width=2,
-                )
-                for k, (label, colour) in enumerate(zip(labels, PLOT_COLOURS, strict=True))
-            ),
-        )
+            self.now.append(gui.add_markdown(""))
 
     def plot(self, history: History) -> None:
         if len(history.t) < 2:
             return
         t = history.t - history.t[-1]
         blocks = (history.position, history.rendered, history.tensions)
-        for handle, block, (_, labels) in zip(self.plots, blocks, self.SERIES, strict=True):
+        for handle, now, block, (title, labels) in zip(
+            self.plots, self.now, blocks, self.SERIES, strict=True
+        ):
             handle.data = (t, block[:, 0], block[:, 1], block[:, 2])
-            handle.series = self._series(labels, block[-1])
+            unit = title[title.rindex("(") + 1 : -1]
+            values = ", ".join(f"{k} {v:+.3f}" for k, v in zip(labels, block[-1], strict=True))
+            now.content = f"now: {values} {unit}"
 
 
 class WorkspacePanel(Panel):
@@ -584,13 +583,13 @@ class LoopPanel(Panel):
 
 DEFAULT_PANELS: Sequence[type[Panel]] = (
     ViewPanel,
+    ForcePanel,
     LegendPanel,
+    PlotsPanel,
+    FingertipPanel,
     RolePanel,
     DevicePanel,
-    FingertipPanel,
-    ForcePanel,
     ExamplesPanel,
-    PlotsPanel,
     WorkspacePanel,
     LoopPanel,
 )

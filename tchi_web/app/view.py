@@ -32,9 +32,9 @@ from tchi_web.haptics.scene import Scene
 
 __all__ = ["ARROW_M_PER_N", "VIEWS", "CameraPose", "Display", "SceneView", "View", "camera_pose"]
 
-ARROW_M_PER_N = 0.04
-"""Forces are drawn 4 cm per newton by default (the arrow-scale control changes it): 1 N is then
-about 35 px long in the back's Student view and 20 px in a paper example's Device view."""
+ARROW_M_PER_N = 0.06
+"""On the back, forces are drawn 6 cm per newton by default (the arrow-scale control changes it):
+1 N is then about 35 px long in the Student view, well clear of the thimble."""
 DEMO_ARROW_M_PER_N = 0.1
 """On the paper's demos (a whole device seen from further away, forces of about 1 N) forces are
 drawn 10 cm per newton."""
@@ -43,9 +43,13 @@ FORCE_SET_M_PER_N = 0.02
 CABLE_PX = 5.0
 """Cables are drawn this many pixels thick, whatever the distance."""
 BASE_PX = 7.0
+TETRA_INSET = 0.02
+"""The tetrahedron is drawn shrunk by this fraction towards its centroid."""
 PROJECTION_PX = 3.0
-FINGERTIP_M = 0.009
-"""Radius of the thimble at the fingertip, m (a fingertip is about 16 mm across)."""
+PROJECTION_MAX_M = 10.0
+"""The projection line is drawn only when it meets y = 0 within this distance of P, m."""
+FINGERTIP_M = 0.011
+"""Radius of the thimble at the fingertip, m (a thimble is about 20 mm across)."""
 DEMO_FINGERTIP_M = 0.016
 """On scenes without the back (the paper's demos, seen whole from further away) it is drawn
 larger, so that it stays at least 12 px across."""
@@ -58,7 +62,7 @@ BLUE = (30, 70, 200)
 ORANGE = (255, 140, 0)
 GREEN = (20, 170, 60)
 RED = (220, 30, 30)
-GREY = (115, 115, 115)
+GREY = (70, 70, 70)
 MAGENTA = (220, 0, 220)
 SKIN = (214, 158, 128)
 SITE = (40, 40, 40)
@@ -425,7 +429,11 @@ class SceneView:
         return np.array([[p, b] for b in self.scene.geometry.base_points])
 
     def _tetra_vertices(self, p: np.ndarray) -> np.ndarray:
-        return np.vstack([self.scene.geometry.base_points, p])
+        """B1B2B3P drawn a little inside its edges (`TETRA_INSET`), so that its translucent
+        faces lie behind the cables and the base, not over them, and their colours stay true."""
+        v = np.vstack([self.scene.geometry.base_points, p])
+        centre = v.mean(axis=0)
+        return centre + (1.0 - TETRA_INSET) * (v - centre)
 
     def update(self, d: Display) -> None:
         """Move every dynamic node to the display state (call inside ``server.atomic()``).
@@ -443,7 +451,12 @@ class SceneView:
         self.desired.points = np.array([[p, p + s * d.desired]])
         self.rendered.points = np.array([[p, p + s * d.rendered]])
         check = d.check
-        visible = check is not None and bool(np.any(d.desired)) and np.isfinite(check.L)
+        visible = (
+            check is not None
+            and bool(np.any(d.desired))
+            and np.isfinite(check.L)
+            and abs(check.L) < PROJECTION_MAX_M
+        )
         if self.projection_line.visible != visible:
             self.projection_line.visible = self.projection_point.visible = visible
         if visible and check is not None:

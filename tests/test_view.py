@@ -1,0 +1,187 @@
+"""What a newcomer sees at the default view, checked by pixels in a real chromium.
+
+Each page opens on its scene's default camera (`camera_pose`: the back's Student view, the
+paper examples' Device view); points of the scene are projected with that camera into the
+1280 x 800 screenshot, and the colours drawn near them are counted. Screenshots are written to
+``out/screenshots/`` for a person to look at.
+"""
+
+import numpy as np
+import pytest
+from PIL import Image
+from test_app import SHOTS, TOKEN, browser, free_port, open_page, wait_for
+
+from tchi_web.app.server import TchiApp
+from tchi_web.app.view import (
+    CABLE_PX,
+    MAGENTA,
+    PANEL_PX,
+    CameraPose,
+    camera_pose,
+)
+from tchi_web.haptics.scene import SCENES
+
+__all__ = ["browser"]  # the module-scoped browser fixture, shared
+
+W, H = 1280, 800
+CANVAS = W - PANEL_PX  # the part of the canvas the GUI panel does not cover
+YELLOW = (255, 200, 40)
+
+
+def project(point, pose: CameraPose) -> np.ndarray:
+    """Pixel (x, y) of a point (m) for a camera pose on a W x H canvas."""
+    f = pose.look_at - pose.position
+    f = f / np.linalg.norm(f)
+    u = pose.up - np.dot(pose.up, f) * f
+    u = u / np.linalg.norm(u)
+    r = np.cross(f, u)
+    rel = np.asarray(point, dtype=float) - pose.position
+    x, y, z = rel @ r, rel @ u, rel @ f
+    t = np.tan(pose.fov / 2)
+    return np.array([(x / (z * t * W / H) + 1) / 2 * W, (1 - y / (z * t)) / 2 * H])
+
+
+def near(image: np.ndarray, at, radius: float, colour, tolerance: int = 45) -> int:
+    """How many pixels within ``radius`` px of ``at`` have about ``colour``."""
+    ys, xs = np.mgrid[0:H, 0:W]
+    disc = (xs - at[0]) ** 2 + (ys - at[1]) ** 2 <= radius**2
+    close = np.all(np.abs(image - np.asarray(colour)) <= tolerance, axis=2)
+    return int(np.sum(disc & close))
+
+
+def screenshot(page, name: str) -> np.ndarray:
+    """The page once its picture has settled (the client fades the scene in, and software
+    WebGL on two cores is slow): two shots 2 s apart that hardly differ."""
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    path = SHOTS / name
+    before = None
+    for _ in range(30):
+        page.wait_for_timeout(2000)
+        page.screenshot(path=str(path), timeout=90000)
+        image = np.asarray(Image.open(path).convert("RGB"), dtype=int)
+        if before is not None and np.abs(image - before)[:, :CANVAS].mean() < 0.5:
+            break
+        before = image
+    return image
+
+
+# The paper example's tests come first: the back's app (a module fixture) starts after them, so
+# that no two servo loops share the machine with the browser.
+
+
+def test_a_paper_example_at_its_default_view():
+    """Opens in the Device view: the whole base triangle inside the visible canvas."""
+    app = TchiApp(SCENES / "paper_example_2.toml", port=free_port(), instructor_token=TOKEN)
+    pose = camera_pose(app.view.default_view, app.scene, np.asarray(app.scene.start))
+    assert app.view.default_view == "Device"
+    for b in app.scene.geometry.base_points:
+        x, y = project(b, pose)
+        assert 20 < x < CANVAS - 20 and 20 < y < H - 20, (b, x, y)
+    edges = np.linalg.norm(
+        np.diff([project(b, pose) for b in app.scene.geometry.base_points], axis=0), axis=1
+    )
+    assert edges.min() > 150  # px: seen with depth, not end-on
+    app.server.stop()
+
+
+def test_the_base_is_drawn_where_the_device_view_puts_it(browser):
+    app = TchiApp(SCENES / "paper_example_2.toml", port=free_port(), instructor_token=TOKEN)
+    app.start()
+    try:
+        pose = camera_pose("Device", app.scene, np.asarray(app.scene.start))
+        page = open_page(browser, app.url)
+        image = screenshot(page, "default_paper_example_2.png")
+        base = app.scene.geometry.base_points
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            mid = project((base[a] + base[b]) / 2, pose)
+            blue = image[..., 2] - image[..., 0]
+            ys, xs = np.mgrid[0:H, 0:W]
+            disc = (xs - mid[0]) ** 2 + (ys - mid[1]) ** 2 <= 8**2
+            assert np.sum(disc & (blue > 40)) >= 20, f"edge B{a + 1}B{b + 1}"
+        page.close()
+    finally:
+        app.stop()
+
+
+@pytest.fixture(scope="module")
+def back_app():
+    app = TchiApp(SCENES / "back.toml", device="sim", port=free_port(), instructor_token=TOKEN)
+    app.start()
+    yield app
+    app.stop()
+
+
+def test_the_back_at_its_default_view(browser, back_app):
+    app = back_app
+    pose = camera_pose(app.view.default_view, app.scene, np.asarray(app.scene.start))
+    assert app.view.default_view == "Student"
+    # A typed 1 N force along the screen's up (the head), so its arrow lies across the view.
+    app.set_force(
+        source="typed",
+        typed=tuple(pose.up),
+        strategy=app.scene.strategy,
+        show_force_set=False,
+    )
+    wait_for(lambda: app.display is not None and np.allclose(app.display.desired, pose.up))
+    app.view.show_labels(False)  # the labels toggle: the arrow runs along the midline's labels
+    page = open_page(browser, app.url)
+    image = screenshot(page, "default_back.png")
+    canvas = image[:, :CANVAS]
+    # The back: skin-coloured pixels (warm, red over green over blue) fill over 15% of the view.
+    r, g, b = canvas[..., 0], canvas[..., 1], canvas[..., 2]
+    skin = (r > 120) & (r - b > 35) & (r > g) & (g > b)
+    assert skin.mean() > 0.15, f"the back covers only {skin.mean():.0%} of the view"
+    # The thimble at the fingertip: at least a 12 px disc of its yellow.
+    tip = np.asarray(app.display.position)
+    assert near(image, project(tip, pose), 16, YELLOW, 70) >= 113  # a 12 px disc
+    # A 1 N arrow (orange, 6 cm) is clearly visible along its length.
+    end = tip + app.view.arrow_m_per_n * np.asarray(pose.up)
+    along = [project(tip + s * (end - tip), pose) for s in np.linspace(0.45, 0.9, 4)]
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    lit_green = (g - r > 30) & (g - b > 10)  # the arrows are lit: their colours wash out
+    lit_orange = (r > 200) & (b < 140) & (r - b > 80)
+    ys, xs = np.mgrid[0:H, 0:W]
+    drawn = [
+        int(np.sum(((xs - x) ** 2 + (ys - y) ** 2 <= 25) & (lit_green | lit_orange)))
+        for x, y in along
+    ]
+    assert min(drawn) >= 6, drawn  # orange desired (the green rendered one lies along it)
+    assert np.linalg.norm(project(end, pose) - project(tip, pose)) > 25  # px for 1 N
+    # The legend's colour bar: grey and magenta blocks in the panel.
+    panel = image[:, CANVAS:]
+    assert np.sum(np.all(np.abs(panel - MAGENTA) <= 10, axis=2)) >= 300
+    assert page.get_by_text("magenta", exact=False).first.is_visible()
+    # The three cables: hiding them changes the pixels along each, CABLE_PX wide.
+    app.view.cables.visible = False
+    try:
+        without = screenshot(page, "default_back_no_cables.png")
+    finally:
+        app.view.cables.visible = True
+    changed = np.any(np.abs(image - without) > 40, axis=2)
+    ys, xs = np.mgrid[0:H, 0:W]
+    for base in app.scene.geometry.base_points:
+        widths = []
+        for s in np.linspace(0.08, 0.3, 6):
+            x, y = project(tip + s * (base - tip), pose)
+            if 0 <= x < CANVAS and 0 <= y < H:
+                widths.append(int(np.sum(changed & ((xs - x) ** 2 + (ys - y) ** 2 <= 16))))
+        assert len(widths) >= 4 and np.median(widths) >= CABLE_PX, (base, widths)
+    page.close()
+    app.view.show_labels(True)
+
+
+def test_plots_have_a_time_axis_in_seconds(browser, back_app):
+    page = open_page(browser, back_app.url)
+    try:
+        page.get_by_text("now: x", exact=False).first.wait_for(timeout=60000)  # current values
+        plots = [
+            plot for ps in back_app.panels.values() for p in ps for plot in getattr(p, "plots", ())
+        ]
+        assert plots and len(plots) % 3 == 0  # three per page (pages just closed may linger)
+        for plot in plots:
+            assert plot.scales == {"x": {"time": False}}  # seconds, not dates
+            assert plot.axes is not None and plot.axes[0]["label"] == "t (s), 0 = now"
+            t = plot.data[0]
+            assert len(t) > 10 and -5.5 < t[0] < -1.0 and t[-1] == 0.0  # the last 5 s, to now
+    finally:
+        page.close()
