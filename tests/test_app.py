@@ -101,9 +101,9 @@ def input_for(page, label):
 def unlock(page):
     # Generous waits: two pages drawing the back in software WebGL share two cores with the
     # server and the servo loop.
-    input_for(page, "Instructor token").fill(TOKEN, timeout=60000)
-    page.get_by_role("button", name="Unlock instructor controls").click(timeout=60000)
-    page.get_by_text("Instructor: controls unlocked.").wait_for(timeout=60000)
+    input_for(page, "Instructor token").fill(TOKEN, timeout=120000)
+    page.get_by_role("button", name="Unlock instructor controls").click(timeout=120000)
+    page.get_by_text("Instructor: controls unlocked.").wait_for(timeout=120000)
 
 
 def test_page_connects_and_shows_every_node(browser, app):
@@ -195,7 +195,7 @@ def test_dragging_the_hand_moves_the_finger_for_instructors_only(browser, app):
     viewer = open_page(browser, app.url)
     before = tuple(app.loop.target)
     drag_target(viewer, goal)
-    viewer.get_by_text("Unlock the instructor role to move the fingertip.").wait_for(timeout=10000)
+    viewer.get_by_text("Unlock the instructor role to move the fingertip.").wait_for(timeout=60000)
     assert tuple(app.loop.target) == before
     instructor = open_page(browser, app.url)
     unlock(instructor)
@@ -227,7 +227,7 @@ def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_ov
         assert travel > 0.01  # the finger moves between sites
         assert any(touch and force > 0.5 for _, touch, force in seen)  # and presses the skin
         page = open_page(browser, live.url)
-        page.get_by_text("simulated student").wait_for(timeout=30000)
+        page.get_by_text("simulated student").wait_for(timeout=90000)
         SHOTS.mkdir(parents=True, exist_ok=True)
         page.wait_for_timeout(4000)  # the client fades the scene in
         page.screenshot(path=str(SHOTS / "app_live.png"))
@@ -241,7 +241,7 @@ def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_ov
         )
         time.sleep(1.0)
         assert np.linalg.norm(np.array(live.loop.state.step.position) - goal) < 0.003  # it stays
-        page.get_by_role("button", name="Resume the scripted session").click()
+        page.get_by_role("button", name="Resume the scripted session").click(timeout=90000)
         wait_for(
             lambda: np.linalg.norm(np.array(live.loop.state.step.position) - goal) > 0.02,
             what="the script taking the hand again",
@@ -254,7 +254,7 @@ def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_ov
 def test_a_viewer_without_the_token_cannot_change_parameters(browser, app):
     page = open_page(browser, app.url)
     lx = page.get_by_label("Lx (m)")
-    page.get_by_text("Viewer: controls are locked.").wait_for(timeout=30000)
+    page.get_by_text("Viewer: controls are locked.").wait_for(timeout=90000)
     wait_for(lx.is_disabled, what="the viewer's controls locked")
     with pytest.raises(playwright.Error):
         lx.fill("0.5", timeout=1500)
@@ -271,7 +271,7 @@ def test_a_viewer_without_the_token_cannot_change_parameters(browser, app):
     wrong = input_for(page, "Instructor token")
     wrong.fill("not-the-token")
     page.get_by_role("button", name="Unlock instructor controls").click()
-    page.get_by_text("Wrong token").wait_for(timeout=10000)
+    page.get_by_text("Wrong token").wait_for(timeout=60000)
     assert page.get_by_text("Viewer: controls are locked.").is_visible()
     assert page.get_by_label("Lz (m)").is_disabled()  # untouched inputs stay locked
     page.close()

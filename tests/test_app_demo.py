@@ -20,8 +20,8 @@ def example_2():
 def test_paper_example_2_shows_infeasible(browser, example_2):
     SHOTS.mkdir(parents=True, exist_ok=True)
     page = open_page(browser, example_2.url)
-    page.get_by_text("NOT feasible").first.wait_for(timeout=10000)
-    page.get_by_text("t2 = -0.187 N FAIL").wait_for(timeout=10000)
+    page.get_by_text("NOT feasible").first.wait_for(timeout=60000)
+    page.get_by_text("t2 = -0.187 N FAIL").wait_for(timeout=60000)
     state = page.evaluate(
         "() => window.__viserSceneTree.getState()['/tchi/projection/point'].message.props.color"
     )
@@ -33,7 +33,7 @@ def test_paper_example_2_shows_infeasible(browser, example_2):
     # The guided tour: Example 3 is feasible, its projection green.
     unlock(page)
     page.get_by_role("button", name="Example 3").click()
-    page.get_by_text("t2 = +0.111 N pass").wait_for(timeout=10000)
+    page.get_by_text("t2 = +0.111 N pass").wait_for(timeout=60000)
     wait_for(
         lambda: (
             page.evaluate(

@@ -182,6 +182,6 @@ def test_plots_have_a_time_axis_in_seconds(browser, back_app):
             assert plot.scales == {"x": {"time": False}}  # seconds, not dates
             assert plot.axes is not None and plot.axes[0]["label"] == "t (s), 0 = now"
             t = plot.data[0]
-            assert len(t) > 10 and -5.5 < t[0] < -1.0 and t[-1] == 0.0  # the last 5 s, to now
+            assert len(t) > 10 and -5.0 <= t[0] < -1.0 and t[-1] == 0.0  # the last 5 s, to now
     finally:
         page.close()

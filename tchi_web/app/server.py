@@ -449,6 +449,8 @@ class TchiApp:
         """The last `HISTORY_S` seconds of displayed states."""
         with self.lock:
             rows = list(self._history)
+        if rows:  # a slow publisher keeps older rows: show the last HISTORY_S seconds only
+            rows = [r for r in rows if r[0] >= rows[-1][0] - HISTORY_S]
         if not rows:
             empty = np.zeros((0, 3))
             return History(np.zeros(0), empty, empty, empty)

@@ -202,7 +202,7 @@ def camera_pose(
     if view == "Top":
         return frame_points(things, (0.0, 1.0, 0.0), head, **size)
     # Device (also Student on a scene without the back): a three-quarter view with depth.
-    return frame_points(things, (-0.55, 0.62, -0.55), (0.0, -1.0, 0.0), **size)
+    return frame_points(things, (-0.62, 0.45, -0.62), (0.0, -1.0, 0.0), **size)
 
 
 _BOX_EDGES = [(a, b) for a in range(8) for b in range(8) if a < b and bin(a ^ b).count("1") == 1]
@@ -311,7 +311,7 @@ class SceneView:
         self.target = None
         if draggable:
             self.target = api.add_transform_controls(
-                "/tchi/target", scale=0.08, disable_rotations=True, position=p
+                "/tchi/target", scale=0.05, disable_rotations=True, position=p
             )
 
     # ------------------------------------------------------------------ static

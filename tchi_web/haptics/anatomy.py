@@ -120,7 +120,8 @@ class Torso:
 
     Attributes:
         mesh: the torso from the neck base to the top of the buttocks, outward normals towards
-            the base (about 23,000 triangles: light enough for software WebGL).
+            the base (about 15,000 triangles: light enough for software WebGL; the touched skin
+            keeps its 2.5 mm grid).
         marks: device-frame points (m) just off the skin for the labels "head", "feet",
             "left" and "right" (the patient's).
     """
@@ -209,7 +210,7 @@ def _torso_half_width(p: BackParameters, s) -> np.ndarray:
     return np.interp(np.asarray(s, float), knots_s, knots_w)
 
 
-def display_torso(p: BackParameters, step: float = 0.006, across: int = 90) -> Torso:
+def display_torso(p: BackParameters, step: float = 0.008, across: int = 72) -> Torso:
     """The torso a medical student recognises, for drawing only (the haptic skin is unchanged).
 
     Inside the touchable patch its surface is the skin's own (`_skin_bulge`), so the finger
