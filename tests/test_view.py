@@ -69,9 +69,10 @@ def screenshot(page, name: str) -> np.ndarray:
 # that no two servo loops share the machine with the browser.
 
 
-def test_a_paper_example_at_its_default_view():
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_each_paper_example_opens_on_the_device_view(k):
     """Opens in the Device view: the whole base triangle inside the visible canvas."""
-    app = TchiApp(SCENES / "paper_example_2.toml", port=free_port(), instructor_token=TOKEN)
+    app = TchiApp(SCENES / f"paper_example_{k}.toml", port=free_port(), instructor_token=TOKEN)
     pose = camera_pose(app.view.default_view, app.scene, np.asarray(app.scene.start))
     assert app.view.default_view == "Device"
     for b in app.scene.geometry.base_points:

@@ -242,15 +242,7 @@ def display_torso(p: BackParameters, step: float = 0.008, across: int = 72) -> T
     buttocks = 0.03 * _smoothstep(1.2 * L, 1.4 * L, S) * _gauss(aw, 0.07, 0.07)
     outside = flank - top + ribs + below * (crests + buttocks - 0.01 * _gauss(W, 0.0, 0.012))
     height = _skin_bulge(p, S, W, levels) + outside
-    vertices = frame.to_device(S, W, -height).reshape(-1, 3)
-    ns, nw = S.shape
-    idx = np.arange(ns * nw).reshape(ns, nw)
-    a, b = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
-    c, d = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    faces = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    if mesh.face_normals[:, 1].mean() > 0:  # outward is towards the base, -y
-        mesh = trimesh.Trimesh(vertices, faces[:, ::-1], process=False)
+    mesh = _grid_surface(frame.to_device(S, W, -height))
 
     def mark(s_m: float, w_m: float, lift: float = 0.03) -> np.ndarray:
         h = float(_skin_bulge(p, s_m, w_m, levels))
@@ -263,6 +255,21 @@ def display_torso(p: BackParameters, step: float = 0.008, across: int = 72) -> T
         "left": mark(0.3 * L, -float(_torso_half_width(p, 0.3 * L)) - 0.02, 0.08),
     }
     return Torso(mesh, marks)
+
+
+def _grid_surface(points: np.ndarray) -> trimesh.Trimesh:
+    """A surface through a grid of points, (rows, columns, 3) m: two triangles a cell,
+    outward normals towards the base (-y)."""
+    ns, nw = points.shape[:2]
+    idx = np.arange(ns * nw).reshape(ns, nw)
+    a, b = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
+    c, d = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    vertices = points.reshape(-1, 3)
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    if mesh.face_normals[:, 1].mean() > 0:
+        mesh = trimesh.Trimesh(vertices, faces[:, ::-1], process=False)
+    return mesh
 
 
 def _skin_point(p, frame, s, w, levels):
@@ -346,15 +353,7 @@ def generate_back(parameters: BackParameters | None = None) -> Anatomy:
     w_axis = np.linspace(-p.width / 2, p.width / 2, round(p.width / p.grid_step) + 1)
     S, W = np.meshgrid(s_axis, w_axis, indexing="ij")
     W = W * (1.0 - (1.0 - p.waist) * _gauss(S, 0.8 * p.spine_length, 0.16 * p.spine_length))
-    vertices = _skin_point(p, frame, S, W, levels).reshape(-1, 3)
-    ns, nw = S.shape
-    idx = np.arange(ns * nw).reshape(ns, nw)
-    a, b = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
-    c, d = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    faces = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
-    skin = trimesh.Trimesh(vertices, faces, process=False)
-    if skin.face_normals[:, 1].mean() > 0:  # outward is towards the base, -y
-        skin = trimesh.Trimesh(vertices, faces[:, ::-1], process=False)
+    skin = _grid_surface(_skin_point(p, frame, S, W, levels))
 
     parts, landmarks = [], {}
     for k in range(len(LEVELS)):
