@@ -186,3 +186,28 @@ def test_plots_have_a_time_axis_in_seconds(browser, back_app):
             assert len(t) > 10 and -5.0 <= t[0] < -1.0 and t[-1] == 0.0  # the last 5 s, to now
     finally:
         page.close()
+
+
+def test_the_view_buttons_frame_each_browser(browser, back_app):
+    """A preset button puts that browser's camera exactly where `camera_pose` says."""
+    page = open_page(browser, back_app.url)
+    try:
+        before = set(back_app.server.get_clients())
+        page.get_by_role("button", name="Top", exact=True).click(timeout=60000)
+        fingertip = None
+        for _ in range(100):
+            clients = [c for k, c in back_app.server.get_clients().items() if k in before]
+            camera = clients[-1].camera
+            display = back_app.display
+            fingertip = np.asarray(display.position if display else back_app.scene.start)
+            want = camera_pose("Top", back_app.scene, fingertip)
+            if np.allclose(camera.look_at, want.look_at, atol=0.05):
+                break
+            page.wait_for_timeout(200)
+        assert np.allclose(camera.look_at, want.look_at, atol=0.05), (camera.look_at, want)
+        assert np.allclose(camera.position, want.position, atol=0.05)
+        image = screenshot(page, "view_top.png")
+        drawn = np.any(np.abs(image[:, :CANVAS] - 255) > 30, axis=2).mean()
+        assert drawn > 0.05, f"the Top view draws only {drawn:.0%} of the canvas"
+    finally:
+        page.close()

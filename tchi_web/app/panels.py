@@ -531,10 +531,10 @@ class ViewPanel(Panel):
             view, self.app.scene, np.asarray(fingertip), width_px=width, height_px=height
         )
         with self.client.atomic():
-            camera.up_direction = pose.up
             camera.fov = pose.fov
+            camera.position = pose.position  # first: viser moves look_at along with it
             camera.look_at = pose.look_at
-            camera.position = pose.position
+            camera.up_direction = pose.up
 
     def update(self, frame: Frame) -> None:
         if self.view == "Close-up":  # the close-up follows the fingertip

@@ -173,10 +173,10 @@ def camera_pose(
 ) -> CameraPose:
     """The preset ``view`` of a scene, framed for a canvas of this size (see `VIEWS`).
 
-    ``Student``: the back as a student standing at the patient's right side sees it, skin
+    ``Student``: the back as a student standing at the patient's left side sees it, skin
     towards the camera, head up, the hand in view. ``Device``: the whole base triangle, the
-    cables and the tetrahedron in a three-quarter view. ``Top``: straight down the base's
-    normal. ``Close-up``: the fingertip and the skin around it.
+    cables and the tetrahedron in a three-quarter view. ``Top``: down the base's normal
+    (tilted 5 degrees, off the orbit axis). ``Close-up``: the fingertip and the skin around it.
     """
     g = scene.geometry
     base = g.base_points
@@ -193,16 +193,19 @@ def camera_pose(
         # From beside the table at the patient's left, looking down onto the back at 40 degrees.
         forward = _unit(np.array([0.0, 1.0, 0.0]) - 0.85 * left)
         return frame_points(np.vstack([torso[::7], fingertip[None, :]]), forward, head, **size)
+    # One screen-up for every view of a scene: the patient's head on the back, else the base
+    # (-y). Changing a browser's camera up-direction on the fly leaves it drawing nothing.
+    up = head if scene.anatomy is not None else np.array([0.0, -1.0, 0.0])
     if view == "Close-up":
         box = fingertip + 0.07 * np.array(
             [[s, t, q] for s in (-1, 1) for t in (-1, 1) for q in (-1, 1)]
         )
         forward = _unit(np.array([0.0, 1.0, 0.0]) + 0.5 * np.cross(head, [0.0, 1.0, 0.0]))
-        return frame_points(box, forward, head, margin=1.0, **size)
+        return frame_points(box, forward, up, margin=1.0, **size)
     if view == "Top":
-        return frame_points(things, (0.0, 1.0, 0.0), head, **size)
+        return frame_points(things, (0.0, 1.0, 0.0) - 0.08 * up, up, **size)
     # Device (also Student on a scene without the back): a three-quarter view with depth.
-    return frame_points(things, (-0.62, 0.45, -0.62), (0.0, -1.0, 0.0), **size)
+    return frame_points(things, (-0.62, 0.45, -0.62), up, **size)
 
 
 _BOX_EDGES = [(a, b) for a in range(8) for b in range(8) if a < b and bin(a ^ b).count("1") == 1]
