@@ -181,8 +181,6 @@ def camera_pose(
     g = scene.geometry
     base = g.base_points
     head = _unit(base[0] - base[2])  # the back's spine runs parallel to B1B3, head towards B1
-    objects = [np.asarray(d.vertices)[::97] for o in scene.objects for d in o.drawables(g)]
-    things = np.vstack([base, fingertip[None, :], *objects])
     size = dict(width_px=width_px, height_px=height_px)
     if view == "Student" and scene.anatomy is not None:
         torso = scene.anatomy.torso.mesh.vertices
@@ -202,6 +200,9 @@ def camera_pose(
         )
         forward = _unit(np.array([0.0, 1.0, 0.0]) + 0.5 * np.cross(head, [0.0, 1.0, 0.0]))
         return frame_points(box, forward, up, margin=1.0, **size)
+    # The whole scene (for Top and Device): the base, the fingertip and what the objects draw.
+    objects = [np.asarray(d.vertices)[::97] for o in scene.objects for d in o.drawables(g)]
+    things = np.vstack([base, fingertip[None, :], *objects])
     if view == "Top":
         return frame_points(things, (0.0, 1.0, 0.0) - 0.08 * up, up, **size)
     # Device (also Student on a scene without the back): a three-quarter view with depth.

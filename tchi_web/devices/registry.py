@@ -40,7 +40,6 @@ __all__ = [
     "parse_device_uri",
     "register_device",
     "register_transport",
-    "schemes",
 ]
 
 
@@ -153,12 +152,6 @@ def extension_modules() -> list[str]:
     """The modules outside tchi-web that registered a scheme (a servo process imports them)."""
     modules = {s.module for s in _SCHEMES.values()}
     return sorted(m for m in modules if m.split(".")[0] != "tchi_web")
-
-
-def schemes() -> dict[str, str]:
-    """Registered schemes -> an example URI each."""
-    _load_builtins()
-    return {name: s.example for name, s in _SCHEMES.items()}
 
 
 def _add(scheme: _Scheme) -> None:
