@@ -2,6 +2,7 @@
 (also used by ``bench/app.py``)."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -51,3 +52,29 @@ def cli():
         return Run(proc)
 
     return run
+
+
+@pytest.fixture(scope="session")
+def browser():
+    """One headless Debian chromium for the whole run."""
+    from playwright.sync_api import sync_playwright
+
+    path = shutil.which("chromium")
+    if path is None:
+        pytest.fail("Debian's chromium is not installed (apt-get install chromium)")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=path, args=CHROMIUM_FLAGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture(autouse=True)
+def _close_pages():
+    """Close the pages a test opened with ``webpage.open_page``, also when it failed."""
+    yield
+    from webpage import OPEN_PAGES
+
+    while OPEN_PAGES:
+        page = OPEN_PAGES.pop()
+        if not page.is_closed():
+            page.close()

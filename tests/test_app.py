@@ -3,23 +3,29 @@
 Screenshots are written to ``out/screenshots/`` (git-ignored) so a person can look at them.
 """
 
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
-from conftest import CHROMIUM_FLAGS, ROOT
+from conftest import ROOT
 from playwright import sync_api as playwright
+from webpage import (
+    SHOTS,
+    TOKEN,
+    free_port,
+    input_for,
+    node_position,
+    open_page,
+    unlock,
+    wait_for,
+)
 
 from tchi_web.app.server import TchiApp
 from tchi_web.haptics.scene import SCENES
 
-SHOTS = ROOT / "out" / "screenshots"
-TOKEN = "test-token"
 NODES = [
     "/tchi/base",
     "/tchi/cables",
@@ -35,75 +41,12 @@ NODES = [
 ]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def browser():
-    path = shutil.which("chromium")
-    if path is None:
-        pytest.fail("Debian's chromium is not installed (apt-get install chromium)")
-    with playwright.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=path, args=CHROMIUM_FLAGS)
-        yield b
-        b.close()
-
-
 @pytest.fixture(scope="module")
 def app():
     app = TchiApp(SCENES / "back.toml", device="sim", port=free_port(), instructor_token=TOKEN)
     app.start()
     yield app
     app.stop()
-
-
-def wait_for(predicate, timeout=20.0, what="condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-def open_page(browser, url):
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
-    page.goto(url)
-    page.wait_for_function(  # software WebGL on two cores: a busy page can take a while
-        "() => window.__viserMutable && window.__viserMutable.nodeRefFromName['/tchi/fingertip']",
-        timeout=90000,
-    )
-    return page
-
-
-def node_position(page, name):
-    """Where the page draws a node, m: its three.js object, else the pose it was created at."""
-    return np.array(
-        page.evaluate(
-            "n => { const r = window.__viserMutable.nodeRefFromName[n];"
-            " if (r && r.position) return [r.position.x, r.position.y, r.position.z];"
-            " const d = window.__viserMutable.nodePoseData[n]; return d ? d.position : null; }",
-            name,
-        )
-    )
-
-
-def input_for(page, label):
-    """The input in the GUI row of ``label``."""
-    row = page.locator("div.mantine-Flex-root", has=page.locator(f"label:text-is('{label}')"))
-    return row.locator("input").first
-
-
-def unlock(page):
-    # Generous waits: two pages drawing the back in software WebGL share two cores with the
-    # server and the servo loop.
-    input_for(page, "Instructor token").fill(TOKEN, timeout=120000)
-    page.get_by_role("button", name="Unlock instructor controls").click(timeout=120000)
-    page.get_by_text("Instructor: controls unlocked.").wait_for(timeout=120000)
 
 
 def test_page_connects_and_shows_every_node(browser, app):
@@ -128,7 +71,7 @@ def canvas_pixels(page, path):
 
 def test_screenshot_is_not_blank_and_shows_the_cables(browser, app):
     SHOTS.mkdir(parents=True, exist_ok=True)
-    page = open_page(browser, app.url)
+    page = open_page(browser, app.url, sharp=True)
     with_cables = canvas_pixels(page, SHOTS / "app_back.png")
     background = np.array([255, 255, 255])
     drawn = np.any(np.abs(with_cables - background) > 30, axis=2).mean()

@@ -1,12 +1,10 @@
 """The instructor demos of the paper's examples in the browser (a server of their own)."""
 
 import pytest
-from test_app import SHOTS, TOKEN, browser, free_port, node_position, open_page, unlock, wait_for
+from webpage import SHOTS, TOKEN, free_port, node_position, open_page, unlock, wait_for
 
 from tchi_web.app.server import TchiApp
 from tchi_web.haptics.scene import SCENES
-
-__all__ = ["browser"]  # the module-scoped browser fixture, shared
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +17,7 @@ def example_2():
 
 def test_paper_example_2_shows_infeasible(browser, example_2):
     SHOTS.mkdir(parents=True, exist_ok=True)
-    page = open_page(browser, example_2.url)
+    page = open_page(browser, example_2.url, sharp=True)
     page.get_by_text("NOT feasible").first.wait_for(timeout=60000)
     page.get_by_text("t2 = -0.187 N FAIL").wait_for(timeout=60000)
     state = page.evaluate(

@@ -15,7 +15,7 @@ import threading
 import numpy as np
 import pytest
 from conftest import ROOT
-from test_app import TOKEN, browser, free_port, open_page, wait_for
+from webpage import TOKEN, free_port, open_page, wait_for
 
 from tchi_web.devices.device import FingerPhysics, scripted_target
 from tchi_web.devices.link import DeviceEmulator
@@ -23,8 +23,6 @@ from tchi_web.devices.registry import listen_transport, open_device, parse_devic
 from tchi_web.devices.servo import ServoLoop
 from tchi_web.haptics.objects import OBJECT_TYPES
 from tchi_web.haptics.scene import SCENES, HapticPipeline, load_scene
-
-__all__ = ["browser"]  # the module-scoped browser fixture, shared
 
 
 @pytest.fixture(scope="module")

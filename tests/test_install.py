@@ -16,7 +16,7 @@ import urllib.request
 
 import pytest
 from conftest import ROOT
-from test_app import free_port
+from webpage import free_port
 
 
 @pytest.fixture(scope="module")

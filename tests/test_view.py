@@ -9,7 +9,7 @@ paper examples' Device view); points of the scene are projected with that camera
 import numpy as np
 import pytest
 from PIL import Image
-from test_app import SHOTS, TOKEN, browser, free_port, open_page, wait_for
+from webpage import SHOTS, TOKEN, free_port, open_page, wait_for
 
 from tchi_web.app.server import TchiApp
 from tchi_web.app.view import (
@@ -20,8 +20,6 @@ from tchi_web.app.view import (
     camera_pose,
 )
 from tchi_web.haptics.scene import SCENES
-
-__all__ = ["browser"]  # the module-scoped browser fixture, shared
 
 W, H = 1280, 800
 CANVAS = W - PANEL_PX  # the part of the canvas the GUI panel does not cover
@@ -90,7 +88,7 @@ def test_the_base_is_drawn_where_the_device_view_puts_it(browser):
     app.start()
     try:
         pose = camera_pose("Device", app.scene, np.asarray(app.scene.start))
-        page = open_page(browser, app.url)
+        page = open_page(browser, app.url, sharp=True)
         image = screenshot(page, "default_paper_example_2.png")
         base = app.scene.geometry.base_points
         for a, b in ((0, 1), (1, 2), (2, 0)):
@@ -125,7 +123,7 @@ def test_the_back_at_its_default_view(browser, back_app):
     )
     wait_for(lambda: app.display is not None and np.allclose(app.display.desired, pose.up))
     app.view.show_labels(False)  # the labels toggle: the arrow runs along the midline's labels
-    page = open_page(browser, app.url)
+    page = open_page(browser, app.url, sharp=True)
     image = screenshot(page, "default_back.png")
     canvas = image[:, :CANVAS]
     # The back: skin-coloured pixels (warm, red over green over blue) fill over 15% of the view.
@@ -190,7 +188,7 @@ def test_plots_have_a_time_axis_in_seconds(browser, back_app):
 
 def test_the_view_buttons_frame_each_browser(browser, back_app):
     """A preset button puts that browser's camera exactly where `camera_pose` says."""
-    page = open_page(browser, back_app.url)
+    page = open_page(browser, back_app.url, sharp=True)
     try:
         before = set(back_app.server.get_clients())
         page.get_by_role("button", name="Top", exact=True).click(timeout=60000)

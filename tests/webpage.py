@@ -1,0 +1,106 @@
+"""Helpers for the browser tests: pages of a real viser server in Debian's headless chromium.
+
+Software WebGL on two cores is the budget: every page draws at `FRAME_RATE_HZ` (its animation
+frames are paced by a timer), and the `conftest` closes whatever page a test leaves open, also
+when the test fails, so one failure cannot slow the next tests down.
+"""
+
+import socket
+import time
+
+import numpy as np
+from conftest import ROOT
+
+SHOTS = ROOT / "out" / "screenshots"
+TOKEN = "test-token"
+FRAME_RATE_HZ = 12
+"""Animation frames per second of a test page; viser draws and drains its messages in them."""
+DRAFT_DPR = 0.25
+"""Device pixels per CSS pixel of the 3D view of a page that no test looks at (viser's
+``fixedDpr``): software WebGL's cost grows with the pixels drawn, the layout stays the same."""
+
+OPEN_PAGES: list = []
+"""Pages opened by `open_page`, closed by the ``conftest`` after each test."""
+
+# requestAnimationFrame paced by one timer: the callbacks queued in a frame all run together, with
+# one timestamp, as in a browser's frame, but FRAME_RATE_HZ times a second rather than 60.
+_PACED_FRAMES = """
+(() => {
+  const frameMs = 1000 / FRAME_RATE_HZ;
+  let queue = new Map(), nextId = 1, timer = null;
+  const flush = () => {
+    timer = null;
+    const due = queue;
+    queue = new Map();
+    const now = performance.now();
+    for (const cb of due.values()) {
+      try { cb(now); } catch (e) { setTimeout(() => { throw e; }); }
+    }
+  };
+  window.requestAnimationFrame = (cb) => {
+    const id = nextId++;
+    queue.set(id, cb);
+    if (timer === null) timer = setTimeout(flush, frameMs);
+    return id;
+  };
+  window.cancelAnimationFrame = (id) => { queue.delete(id); };
+})();
+""".replace("FRAME_RATE_HZ", str(FRAME_RATE_HZ))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate, timeout=20.0, what="condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def open_page(browser, url, *, sharp=False, width=1280, height=800):
+    """A page of ``url`` once viser has drawn the fingertip; closed after the test.
+
+    ``sharp``: draw the 3D view at full resolution, for the tests that read its pixels; other
+    pages draw it at `DRAFT_DPR`.
+    """
+    page = browser.new_page(viewport={"width": width, "height": height})
+    OPEN_PAGES.append(page)
+    page.add_init_script(_PACED_FRAMES)
+    page.goto(url if sharp else f"{url.rstrip('/')}/?fixedDpr={DRAFT_DPR}")
+    page.wait_for_function(  # software WebGL on two cores: a busy page can take a while
+        "() => window.__viserMutable && window.__viserMutable.nodeRefFromName['/tchi/fingertip']",
+        timeout=90000,
+    )
+    return page
+
+
+def node_position(page, name):
+    """Where the page draws a node, m: its three.js object, else the pose it was created at."""
+    return np.array(
+        page.evaluate(
+            "n => { const r = window.__viserMutable.nodeRefFromName[n];"
+            " if (r && r.position) return [r.position.x, r.position.y, r.position.z];"
+            " const d = window.__viserMutable.nodePoseData[n]; return d ? d.position : null; }",
+            name,
+        )
+    )
+
+
+def input_for(page, label):
+    """The input in the GUI row of ``label``."""
+    row = page.locator("div.mantine-Flex-root", has=page.locator(f"label:text-is('{label}')"))
+    return row.locator("input").first
+
+
+def unlock(page):
+    """Type the instructor token and wait for the role."""
+    input_for(page, "Instructor token").fill(TOKEN, timeout=120000)
+    page.get_by_role("button", name="Unlock instructor controls").click(timeout=120000)
+    page.get_by_text("Instructor: controls unlocked.").wait_for(timeout=120000)
