@@ -13,7 +13,7 @@ import math
 import os
 import sys
 from collections.abc import Callable, Sequence
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -548,14 +548,14 @@ def _serve_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=_serve)
 
 
-def _serve(args: argparse.Namespace) -> int:
+def _serve(args: argparse.Namespace, command: str = "serve", **options: Any) -> int:
     import signal
     import threading
 
     from tchi_web.app.server import TchiApp
 
     if not 0 < args.port < 65536:
-        raise UsageError(f"tchi-web serve: --port must be 1-65535, got {args.port}")
+        raise UsageError(f"tchi-web {command}: --port must be 1-65535, got {args.port}")
     try:
         app = TchiApp(
             _scene_path(args.scene),
@@ -564,21 +564,24 @@ def _serve(args: argparse.Namespace) -> int:
             port=args.port,
             instructor_token=args.instructor_token,
             mode=args.mode,
+            **options,
         )
     except OSError as exc:
         raise UsageError(
-            f"tchi-web serve: cannot serve on {args.host}:{args.port} ({exc})"
+            f"tchi-web {command}: cannot serve on {args.host}:{args.port} ({exc})"
         ) from None
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     app.start()
     print(f"tchi-web serving {app.scene.title} at {app.url}", flush=True)
+    if app.trainer is not None:
+        print(f"training results: {app.trainer.store.url}", flush=True)
     print(f"instructor token: {app.token}", flush=True)
     while not done.wait(0.2):
         if app.loop.stats.link_lost:
             print(
-                f"tchi-web serve: device link lost ({app.loop.stats.message}); cables "
+                f"tchi-web {command}: device link lost ({app.loop.stats.message}); cables "
                 "commanded to t_min",
                 file=sys.stderr,
             )
@@ -589,6 +592,113 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="palpation training: the student's task and the instructor's dashboard",
+        description="Serve the training page (the Virtual Haptic Back task with feedback, "
+        "scores stored in the results store, the instructor dashboard), or run a simulated "
+        "student's course against the store with --simulate-student.",
+    )
+    _scene_argument(p)
+    p.add_argument(
+        "--device", default=None, help="device URI (default: the simulated fingertip, sim)"
+    )
+    p.add_argument(
+        "--store",
+        default=None,
+        help="results store: an SQLAlchemy URL (default: SQLite in the user's data directory)",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    p.add_argument("--instructor-token", default=None, help="unlocks the dashboard")
+    p.add_argument(
+        "--simulate-student",
+        default=None,
+        metavar="weber=W[,final=F][,name=N][,seed=S]",
+        help="run a simulated student's course (pre-test, practice sessions, post-test) "
+        "instead of serving",
+    )
+    p.add_argument("--sessions", type=int, default=6, help="practice sessions (default 6)")
+    p.add_argument("--json", action="store_true", help="print the course's results as JSON")
+    _mode_argument(p)
+    p.set_defaults(run=_train)
+
+
+def _student_options(text: str) -> dict[str, str]:
+    options = {}
+    for part in text.split(","):
+        key, eq, value = part.partition("=")
+        if not eq or key.strip() not in ("weber", "final", "name", "seed"):
+            raise UsageError(
+                f"tchi-web train: --simulate-student: {part!r} is not weber=, final=, name= "
+                "or seed="
+            )
+        options[key.strip()] = value.strip()
+    if "weber" not in options:
+        raise UsageError("tchi-web train: --simulate-student needs weber=W (a fraction)")
+    return options
+
+
+def _train(args: argparse.Namespace) -> int:
+    from tchi_web.training.store import open_store
+
+    if args.simulate_student is None:
+        from tchi_web.app.training import TRAINING_PANELS
+
+        store = open_store(args.store)
+        if args.device is None:
+            args.device = "sim"
+        return _serve(args, "train", store=store, panels=TRAINING_PANELS)
+    options = _student_options(args.simulate_student)
+    if not 1 <= args.sessions <= 100:
+        raise UsageError(f"tchi-web train: --sessions must be 1-100, got {args.sessions}")
+
+    def number(key: str, kind: type = float):
+        try:
+            return kind(options[key])
+        except ValueError:
+            raise UsageError(
+                f"tchi-web train: --simulate-student: {key}={options[key]} is not a "
+                f"{'whole number' if kind is int else 'number'}"
+            ) from None
+
+    weber = number("weber")
+    final = number("final") if "final" in options else None
+    seed = number("seed", int) if "seed" in options else 0
+    from tchi_web.haptics.scene import load_scene
+    from tchi_web.training.student import SimulatedStudent, run_course
+
+    scene = load_scene(_scene_path(args.scene))
+    student = SimulatedStudent(weber, final, sessions=args.sessions, seed=seed)
+    name = options.get("name", f"simulated weber={weber:g}")
+    store = open_store(args.store)
+    results = run_course(scene, student, name=name, store=store, seed=seed)
+    rows = [
+        {
+            "session_id": r.session_id,
+            "kind": r.kind,
+            "method": r.method,
+            "weber_fraction": r.weber_fraction,
+            "weber_ci": list(r.weber_ci) if r.weber_ci else None,
+            "accuracy": r.accuracy,
+            "mean_time_s": r.mean_time_s,
+            "trials": len(r.trials),
+        }
+        for r in results
+    ]
+    if args.json:
+        print(json.dumps({"student": name, "store": store.url, "sessions": rows}))
+    else:
+        for r in rows:
+            w = "-" if r["weber_fraction"] is None else f"{r['weber_fraction']:.1%}"
+            print(
+                f"{r['kind']:9s} Weber {w:>6s}  accuracy {r['accuracy']:.0%}  {r['trials']} trials"
+            )
+        print(f"stored in {store.url} as {name!r}")
+    return 0
+
+
 _COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _solve_parser,
     _inspect_parser,
@@ -596,6 +706,7 @@ _COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _run_parser,
     _emulate_parser,
     _serve_parser,
+    _train_parser,
 ]
 
 

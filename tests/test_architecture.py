@@ -7,8 +7,20 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent.parent / "tchi_web"
 # Layer of each subpackage or top-level module; a module may import only lower numbers.
-LAYERS = {"core": 1, "haptics": 2, "devices": 3, "app": 4, "cli": 4, "__main__": 4}
-THIRD_PARTY = {1: {"numpy"}, 2: {"numpy", "trimesh"}, 3: {"numpy", "trimesh", "serial"}}
+LAYERS = {
+    "core": 1,
+    "haptics": 2,
+    "devices": 3,
+    "training": 3,
+    "app": 4,
+    "cli": 4,
+    "__main__": 4,
+}
+THIRD_PARTY = {
+    1: {"numpy"},
+    2: {"numpy", "trimesh"},
+    3: {"numpy", "trimesh", "serial", "sqlalchemy", "questplus"},
+}
 
 
 def layer_of(path: Path) -> int:
@@ -55,6 +67,9 @@ def test_layers_import_only_layers_above():
                 parts = name.split(".")
                 assert len(parts) > 1, f"{path}: import the layer, not the package root"
                 assert LAYERS[parts[1]] <= layer, f"{path} (layer {layer}) imports {name}"
+                own = path.relative_to(PACKAGE).parts[0]
+                if LAYERS[parts[1]] == layer == 3:  # devices and training stand side by side
+                    assert parts[1] == own, f"{path} imports its sibling {name}"
             elif top not in stdlib and layer in THIRD_PARTY:
                 assert top in THIRD_PARTY[layer], f"{path} (layer {layer}) imports {name}"
 

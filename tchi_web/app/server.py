@@ -28,6 +28,7 @@ import numpy as np
 import viser
 
 from tchi_web.app.panels import DEFAULT_PANELS, Frame, Panel, ViewPanel
+from tchi_web.app.training import Trainer
 from tchi_web.app.view import Display, SceneView, View
 from tchi_web.core import (
     Geometry,
@@ -52,6 +53,7 @@ from tchi_web.devices.process import (
 from tchi_web.devices.recording import Mode
 from tchi_web.devices.registry import parse_device_uri
 from tchi_web.haptics.scene import Scene, load_scene
+from tchi_web.training.store import Store
 
 __all__ = ["PAPER_POSE_LENGTHS", "History", "TchiApp"]
 
@@ -92,6 +94,8 @@ class TchiApp:
         update_hz: scene updates per second sent to browsers.
         mode: servo control mode.
         panels: the GUI panel classes of every browser, top to bottom.
+        store: a training results store: the app then runs palpation training (`Trainer`;
+            give ``panels=TRAINING_PANELS`` for the training page).
     """
 
     def __init__(
@@ -105,6 +109,7 @@ class TchiApp:
         update_hz: float = 40.0,
         mode: Mode = "force",
         panels: Sequence[type[Panel]] = DEFAULT_PANELS,
+        store: Store | None = None,
     ):
         self.scene: Scene = load_scene(scene_path)
         self.token = instructor_token or secrets.token_urlsafe(9)
@@ -145,6 +150,7 @@ class TchiApp:
         )
         if self.view.target is not None:
             self.view.target.on_update(self._target_moved)
+        self.trainer = None if store is None else Trainer(self, store)
         self.server.on_client_connect(self._client_connected)
         self.server.on_client_disconnect(self._client_left)
         self._workers = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tchi-workspace")
@@ -477,6 +483,9 @@ class TchiApp:
                 self.view.update(d)
             self.display = d
             self.published += 1
+            state = self.loop.state
+            if self.trainer is not None and state is not None:
+                self.trainer.tick(state.step)
             self._history.append(
                 (time.monotonic(), d.position.copy(), d.rendered.copy(), d.tensions.copy())
             )
@@ -560,7 +569,9 @@ class TchiApp:
         """The simulated user's hand dragged in a page: instructors only."""
         if event.client is None:
             return
-        if not self.is_instructor(event.client):
+        trainer = self.trainer
+        student = trainer is not None and trainer.is_student(event.client)
+        if not (self.is_instructor(event.client) or student):
             event.client.add_notification(
                 "Viewer",
                 "Unlock the instructor role to move the fingertip.",

@@ -34,6 +34,7 @@ from tchi_web.devices.registry import DeviceError, open_device, parse_device_uri
 from tchi_web.devices.registry import extension_modules as device_extensions
 from tchi_web.devices.servo import LoopStats, ServoLoop
 from tchi_web.haptics.objects import extension_modules as object_extensions
+from tchi_web.haptics.render import Region
 from tchi_web.haptics.scene import HapticStep
 
 __all__ = [
@@ -45,6 +46,7 @@ __all__ = [
     "Seqlock",
     "SetGeometry",
     "SetLimits",
+    "SetRegions",
     "SetStrategy",
     "SetTarget",
     "Stop",
@@ -191,6 +193,16 @@ class SetStrategy(LoopCommand):
 
     def apply(self, loop: ServoLoop) -> None:
         loop.set_strategy(self.strategy)
+
+
+@dataclass(frozen=True)
+class SetRegions(LoopCommand):
+    """New compliance regions (applied once the finger is off the skin)."""
+
+    regions: tuple[Region, ...]
+
+    def apply(self, loop: ServoLoop) -> None:
+        loop.set_regions(self.regions)
 
 
 @dataclass(frozen=True)

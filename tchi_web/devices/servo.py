@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -45,6 +45,7 @@ from tchi_web.devices.realtime import (
     wait_until,
 )
 from tchi_web.devices.recording import MODES, Mode, Recorder, TickState
+from tchi_web.haptics.render import Region
 from tchi_web.haptics.scene import HapticPipeline, HapticStep, Scene
 
 __all__ = ["LoopStats", "ServoLoop"]
@@ -159,6 +160,7 @@ class ServoLoop:
         self._armed = False
         self._last_x: tuple[float, float, float] | None = None
         self.after_tick: Callable[[ServoLoop], None] | None = None  # e.g. publish the state
+        self._pending_regions: tuple[Region, ...] | None = None
         self._spin_s = spin_margin_s("normal")
 
     @property
@@ -189,6 +191,11 @@ class ServoLoop:
     def set_strategy(self, strategy: Strategy) -> None:
         """How an infeasible force is mapped (see `map_force`)."""
         self.scene.strategy = strategy
+
+    def set_regions(self, regions: Sequence[Region]) -> None:
+        """New compliance regions, applied on the first tick with the finger off the skin, so
+        that a region never appears under a pressing finger (no jolt)."""
+        self._pending_regions = tuple(regions)
 
     def place_finger(self, position: VecLike) -> None:
         """Put a simulated finger at ``position`` (m), at rest (no-op for real devices)."""
@@ -306,6 +313,10 @@ class ServoLoop:
         x = (float(p[0]), float(p[1]), float(p[2]))
         c = clock()
         stage_sum["kinematics"] += c - b
+        pending = self._pending_regions
+        if pending is not None and (self.state is None or not self.state.step.in_contact):
+            scene.set_regions(pending)
+            self._pending_regions = None
         if self.mode == "position":  # the mode is fixed: contacts are never rendered
             desired, deepest, name = (0.0, 0.0, 0.0), None, ""
         else:

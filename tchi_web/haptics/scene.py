@@ -83,6 +83,15 @@ class Scene:
     demo_force: np.ndarray | None = None
     caption: str = ""
 
+    def set_regions(self, regions) -> None:
+        """Replace the compliance regions (`Region`) of every object that takes them."""
+        takers = [o for o in self.objects if o.takes_regions]
+        if regions and not takers:
+            raise SceneError("compliance regions need a back object")
+        self.regions = list(regions)
+        for obj in takers:
+            obj.renderer.regions = tuple(self.regions)  # type: ignore[attr-defined]
+
     @property
     def triangles(self) -> int:
         """Triangles of all drawn meshes."""
@@ -280,11 +289,8 @@ def load_scene(path: str | Path) -> Scene:
     anatomy = backs[0].anatomy if backs else None
 
     regions = _regions(root, anatomy)
-    takers = [o for o in objects if o.takes_regions]
-    if regions and not takers:
+    if regions and not any(o.takes_regions for o in objects):
         root.fail("compliance", "compliance regions need a back object")
-    for obj in takers:
-        obj.renderer.regions = tuple(regions)  # type: ignore[attr-defined]
 
     start = _start(root.table("fingertip"), geometry, anatomy)
     demo_table = root.table("demo")
@@ -293,7 +299,7 @@ def load_scene(path: str | Path) -> Scene:
     demo_table.done()
     show = root.flag("show_regions", False)
     root.done()
-    return Scene(
+    scene = Scene(
         path=path,
         title=title,
         geometry=geometry,
@@ -308,6 +314,8 @@ def load_scene(path: str | Path) -> Scene:
         demo_force=None if demo_force is None else np.asarray(demo_force),
         caption=caption,
     )
+    scene.set_regions(regions)
+    return scene
 
 
 def _hardware(table: SceneTable) -> HardwareSpec:

@@ -1,0 +1,525 @@
+"""Palpation training in the browser: the student's task and the instructor's dashboard.
+
+`Trainer` runs one `TrainingSession` at a time on the station (one device, one student): it
+hides each trial's region (sent to the servo loop, which applies it only while the finger is
+off the skin, so a region never appears under a pressing finger), times the trial from the
+moment the finger is off the skin, follows the fingertip, and takes the answers. Two panels
+show it:
+
+- `TrainingPanel` (every browser): name or ID, practice or test, the 12 sites as buttons (and as
+  clickable markers on the back), trial, time, feedback, the score, and that student's own
+  past results. After a wrong practice answer the true site is highlighted and the next trial
+  waits until the student has palpated it or presses Next.
+- `DashboardPanel` (instructors only): the class table, one student's learning curves (Weber
+  fraction, accuracy, detection time over sessions), a session's trials, CSV export and
+  deleting a student's records after a confirmation.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TYPE_CHECKING, Literal, cast
+
+import numpy as np
+import viser
+import viser.uplot
+
+from tchi_web.app.panels import ForcePanel, Panel, RolePanel, ViewPanel
+from tchi_web.core import TchiError
+from tchi_web.devices.process import SetRegions
+from tchi_web.haptics.scene import HapticStep
+from tchi_web.training.adaptive import CRITERION, Method
+from tchi_web.training.session import (
+    TOUCH_RADIUS_M,
+    Feedback,
+    Kind,
+    SessionResult,
+    TrainingSession,
+)
+from tchi_web.training.store import Store
+
+if TYPE_CHECKING:
+    from tchi_web.app.server import TchiApp
+
+__all__ = ["TRAINING_PANELS", "DashboardPanel", "Trainer", "TrainingPanel"]
+
+Phase = Literal["idle", "waiting", "trial", "feedback", "finished"]
+SITE_MARKER_M = 0.009
+"""Radius of a site's clickable marker, m."""
+PALPATED_S = 0.5
+"""After a wrong answer, this long in contact at the true site counts as palpating it, s."""
+IDLE_BLUE, TRUTH_GREEN, WRONG_RED = (70, 110, 230), (30, 170, 60), (220, 40, 40)
+
+
+def _node(site: str) -> str:
+    return "/training/sites/" + site.replace(" ", "_")
+
+
+class Trainer:
+    """The station's training state, shared by every browser (see the module docstring)."""
+
+    def __init__(self, app: TchiApp, store: Store):
+        if app.scene.anatomy is None:
+            raise TchiError("training needs a scene with the back (scenes/back.toml)")
+        self.app, self.store = app, store
+        self.session: TrainingSession | None = None
+        self.client_id: int | None = None  # the browser of the running session's student
+        self.phase: Phase = "idle"
+        self.feedback: Feedback | None = None
+        self.result: SessionResult | None = None
+        self.transparent = False
+        self.trial_start: float | None = None  # monotonic s, once the finger is off the skin
+        self._truth_touched = 0.0
+        self._last_t: float | None = None
+        api = app.server.scene
+        self.markers: dict[str, viser.IcosphereHandle] = {}
+        for site, mark in app.scene.anatomy.sites.items():
+            skin, normal = np.asarray(mark["skin"]), np.asarray(mark["normal"])
+            handle = api.add_icosphere(
+                _node(site),
+                radius=SITE_MARKER_M,
+                color=IDLE_BLUE,
+                opacity=0.6,
+                position=tuple(skin + 0.004 * normal),
+                visible=False,
+            )
+            handle.on_click(lambda event, site=site: self.answer(event.client, site))
+            self.markers[site] = handle
+        self.region = api.add_icosphere(
+            "/training/region", radius=0.02, color=(255, 120, 0), opacity=0.45, visible=False
+        )
+
+    # ------------------------------------------------------------------ control
+    def start(self, client: viser.ClientHandle, student: str, kind: Kind, method: Method) -> None:
+        """``student`` starts a session in ``client``'s browser; the first trial follows."""
+        with self.app.lock:
+            if self.phase not in ("idle", "finished"):
+                raise TchiError(f"a session of {self.session.student} runs on this station")  # type: ignore[union-attr]
+            self.session = TrainingSession(
+                self.app.scene,
+                student=student,
+                kind=kind,
+                store=self.store,
+                method=method,
+            )
+            self.client_id, self.result = client.client_id, None
+            self._next()
+        self.app.sync_widgets()
+
+    def set_transparent(self, on: bool) -> None:
+        """Transparent practice: the skin see-through and the hidden region shown."""
+        with self.app.lock:
+            self.transparent = bool(on) and self.session is not None and self.session.kind != "test"
+            self.app.view.see_through(self.transparent)
+            self._show_region()
+
+    def _show_region(self) -> None:
+        trial = None if self.session is None else self.session.trial
+        if trial is not None and self.transparent:
+            self.region.position = tuple(self.session.sites[trial.site])  # type: ignore[union-attr]
+            self.region.visible = True
+        else:
+            self.region.visible = False
+
+    def _next(self) -> None:
+        session = self.session
+        assert session is not None
+        for handle in self.markers.values():
+            handle.color, handle.visible = IDLE_BLUE, True
+        self.feedback = None
+        if session.finished:
+            self.result = session.finish()
+            self.app.loop.send(SetRegions(()))
+            self.phase = "finished"
+            for handle in self.markers.values():
+                handle.visible = False
+            self.set_transparent(False)
+            return
+        session.next_trial()
+        self.app.loop.send(SetRegions(tuple(self.app.scene.regions)))
+        self.phase, self.trial_start = "waiting", None
+        self._show_region()
+
+    def next(self, client: viser.ClientHandle | None) -> None:
+        """The student's Next after the feedback."""
+        with self.app.lock:
+            if self.phase == "feedback" and self.is_student(client):
+                self._next()
+        self.app.sync_widgets()
+
+    def is_student(self, client: viser.ClientHandle | None) -> bool:
+        """Whether ``client`` is the browser of the running session's student."""
+        return client is not None and client.client_id == self.client_id
+
+    def answer(self, client: viser.ClientHandle | None, site: str) -> None:
+        """``client`` names ``site`` (a button or a marker)."""
+        with self.app.lock:
+            session = self.session
+            if (
+                session is None
+                or self.phase not in ("waiting", "trial")
+                or not self.is_student(client)
+            ):
+                return
+            start = self.trial_start
+            elapsed = 0.0 if start is None else time.monotonic() - start
+            self.feedback = feedback = session.answer(site, elapsed)
+            if not feedback.reveal:
+                self._next()
+            else:
+                self.phase = "feedback"
+                self._truth_touched = 0.0
+                self.markers[feedback.true_site].color = TRUTH_GREEN
+                if not feedback.correct:
+                    self.markers[site].color = WRONG_RED
+                if feedback.finished:
+                    self._next()
+        self.app.sync_widgets()
+
+    def stop(self) -> None:
+        """End the running session now (its answered trials are kept and scored)."""
+        with self.app.lock:
+            if self.session is not None and self.phase not in ("idle", "finished"):
+                self.result = self.session.finish()
+                self.phase = "finished"
+                self.app.loop.send(SetRegions(()))
+                for handle in self.markers.values():
+                    handle.visible = False
+                self.set_transparent(False)
+        self.app.sync_widgets()
+
+    def tick(self, step: HapticStep) -> None:
+        """One published state (called at the app's update rate, under its lock)."""
+        session = self.session
+        if session is None:
+            return
+        now = time.monotonic()
+        if self.phase == "waiting" and not step.in_contact:
+            self.phase, self.trial_start = "trial", now
+        if self.phase == "trial":
+            session.observe(now, step)
+        if self.phase == "feedback" and self.feedback and not self.feedback.correct:
+            dt = 0.0 if self._last_t is None else now - self._last_t
+            truth = session.sites[self.feedback.true_site]
+            near = np.linalg.norm(np.asarray(step.proxy) - truth) < TOUCH_RADIUS_M
+            if step.in_contact and near:
+                self._truth_touched += dt
+                if self._truth_touched >= PALPATED_S:
+                    self._next()
+        self._last_t = now
+
+    # ------------------------------------------------------------------ read-outs
+    def status_text(self, client: viser.ClientHandle | None = None) -> str:
+        """The trial, its time, the feedback and the score, for the student's browser and
+        instructors; other browsers see only that the station is busy."""
+        s = self.session
+        if s is None:
+            return "Enter your name or ID, choose practice or test, press **Start**."
+        if client is not None and not (self.is_student(client) or self.app.is_instructor(client)):
+            if self.phase == "finished":
+                return "Enter your name or ID, choose practice or test, press **Start**."
+            return f"A session of **{s.student}** runs on this station."
+        if self.phase == "finished":
+            return self.score_text()
+        trial = s.trial
+        head = f"**{s.student}**, {s.kind}: trial {len(s.results) + (trial is not None)}"
+        if self.phase == "waiting":
+            return head + ": lift the finger off the skin to start."
+        if self.phase == "trial":
+            elapsed = time.monotonic() - (self.trial_start or time.monotonic())
+            return head + f", {elapsed:.0f} s: find the stiffer region and name its site."
+        fb = self.feedback
+        assert fb is not None
+        tail = "Press **Next trial**." if fb.correct else "Palpate it, or press **Next trial**."
+        return f"{head}: {fb.message} {tail}"
+
+    def score_text(self) -> str:
+        r = self.result
+        if r is None:
+            return ""
+        lines = [f"**Session finished** ({r.student}, {r.kind}, {len(r.trials)} trials)."]
+        if r.weber_fraction is not None and r.weber_ci is not None:
+            lines.append(
+                f"Weber fraction {r.weber_fraction:.0%} (95% interval {r.weber_ci[0]:.0%} to "
+                f"{r.weber_ci[1]:.0%}): the difference you localise {CRITERION:.1%} of the time."
+            )
+        lines.append(f"Accuracy {r.accuracy:.0%}, mean detection time {r.mean_time_s:.1f} s.")
+        return "  \n".join(lines)
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None or not math.isfinite(v) else f"{v:.0%}"
+
+
+def _secs(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f} s"
+
+
+class TrainingPanel(Panel):
+    """The student's task (see the module docstring)."""
+
+    title = "Palpation training"
+
+    def add(self, gui: viser.GuiApi) -> None:
+        trainer = self.app.trainer
+        assert trainer is not None
+        self.trainer = trainer
+        self.student = gui.add_text("Name or ID", "")
+        self.kind = gui.add_dropdown("Session", ("practice", "test"), initial_value="practice")
+        self.start = gui.add_button("Start")
+        self.start.on_click(self._start)
+        self.status = gui.add_markdown(trainer.status_text(self.client))
+        self.transparent = gui.add_checkbox("Transparent practice", False)
+        self.transparent.on_update(self._transparent)
+        self.sites: list[viser.GuiButtonGroupHandle] = []
+        levels = sorted({s.split(" ")[0] for s in trainer.markers}, key=lambda v: int(v[1:]))
+        for level in levels:
+            group = gui.add_button_group(level, ("left", "right"))
+            group.on_click(lambda event, level=level: self._answer(event, level))
+            self.sites.append(group)
+        self.next_button = gui.add_button("Next trial")
+        self.next_button.on_click(lambda event: trainer.next(event.client))
+        self.stop = gui.add_button("Stop the session")
+        self.stop.on_click(self._stop)
+        self.own = gui.add_markdown("")
+        self.sync()
+
+    def _start(self, event: viser.GuiEvent) -> None:
+        if event.client is None:
+            return
+        name = self.student.value.strip()
+        if not name:
+            event.client.add_notification("Training", "Enter your name or ID first.", color="red")
+            return
+        try:
+            kind: Kind = "test" if self.kind.value == "test" else "practice"
+            self.trainer.start(event.client, name, kind, "staircase")
+        except TchiError as exc:
+            event.client.add_notification("Training", str(exc), color="red")
+
+    def _answer(self, event: viser.GuiEvent, level: str) -> None:
+        """A site button (button groups cannot be disabled: others' clicks are refused)."""
+        if event.client is None:
+            return
+        if not self.trainer.is_student(event.client):
+            event.client.add_notification(
+                "Training",
+                "Only the browser that started the session answers its trials.",
+                color="yellow",
+                auto_close_seconds=3.0,
+            )
+            return
+        self.trainer.answer(event.client, f"{level} {event.target.value}")
+
+    def _transparent(self, event: viser.GuiEvent) -> None:
+        if event.client is None:
+            return
+        self.trainer.set_transparent(self.transparent.value)
+
+    def _stop(self, event: viser.GuiEvent) -> None:
+        if self.trainer.is_student(event.client) or self.app.is_instructor(event.client):
+            self.trainer.stop()
+
+    def sync(self) -> None:
+        t = self.trainer
+        mine = t.is_student(self.client)
+        running = t.phase in ("waiting", "trial", "feedback")
+        self.start.disabled = running
+        self.next_button.disabled = not (mine and t.phase == "feedback")
+        self.stop.disabled = not running
+        kind = None if t.session is None else t.session.kind
+        self.transparent.disabled = not (running and kind == "practice")
+        if self.transparent.value != t.transparent:
+            self.transparent.value = t.transparent
+        self.status.content = t.status_text(self.client)
+        name = self.student.value.strip() if mine or not running else ""
+        self.own.content = self._own_results(name)
+
+    def update(self, frame) -> None:
+        text = self.trainer.status_text(self.client)
+        if self.status.content != text:
+            self.status.content = text
+
+    def _own_results(self, name: str) -> str:
+        """Only this browser's student's own past sessions."""
+        if not name:
+            return ""
+        rows = self.trainer.store.sessions_of(name)
+        if not rows:
+            return f"No results yet for {name}."
+        lines = [
+            f"**Your results** ({name})",
+            "",
+            "| # | kind | Weber | accuracy | time |",
+            "|---|---|---|---|---|",
+        ]
+        for k, r in enumerate(rows[-8:], start=max(1, len(rows) - 7)):
+            time_s = _secs(r.mean_time_s)
+            lines.append(f"| {k} | {r.kind} | {_pct(r.weber)} | {_pct(r.accuracy)} | {time_s} |")
+        return "\n".join(lines)
+
+
+class DashboardPanel(Panel):
+    """The instructor dashboard (built only once the browser unlocks the instructor role)."""
+
+    title = "Instructor dashboard"
+
+    def build(self) -> None:
+        gui = self.client.gui
+        self.folder = gui.add_folder(self.title, expand_by_default=self.expanded)
+        with self.folder:
+            self.add(gui)
+        self.set_instructor(False)
+
+    def add(self, gui: viser.GuiApi) -> None:
+        self.gui = gui
+        self.locked = gui.add_markdown("Unlock the instructor role to see the class's results.")
+        self.built = False
+
+    def set_instructor(self, instructor: bool) -> None:
+        if instructor and not self.built:
+            self.built = True
+            self.locked.remove()
+            self._build()
+
+    def _build(self) -> None:
+        self.store = self.app.trainer.store  # type: ignore[union-attr]
+        gui = self.client.gui
+        with self.folder:
+            self._add_dashboard(gui)
+        self.show()
+
+    def _add_dashboard(self, gui: viser.GuiApi) -> None:
+        self._sessions: list = []
+        with gui.add_folder("Class", expand_by_default=True):
+            self.table = gui.add_markdown("")
+            self.refresh = gui.add_button("Refresh")
+            self.refresh.on_click(lambda _: self.show())
+        with gui.add_folder("Student", expand_by_default=True):
+            nobody: tuple[str, ...] = ("-",)
+            self.pick = cast("viser.GuiDropdownHandle[str]", gui.add_dropdown("Student", nobody))
+            self.pick.on_update(lambda _: self.show())
+            x = np.zeros(1)
+            self.curves = {}
+            for key, label in (
+                ("weber", "Weber fraction (%)"),
+                ("accuracy", "Accuracy (%)"),
+                ("time", "Detection time (s)"),
+            ):
+                self.curves[key] = gui.add_uplot(
+                    data=(x, x),
+                    series=(
+                        viser.uplot.Series(label="session"),
+                        viser.uplot.Series(label=label, stroke="#1f77b4", width=2),
+                    ),
+                    scales={"x": viser.uplot.Scale(time=False, auto=True)},
+                    aspect=2.0,
+                )
+            self.session_pick = cast(
+                "viser.GuiDropdownHandle[str]", gui.add_dropdown("Session", nobody)
+            )
+            self.session_pick.on_update(lambda _: self._show_trials())
+            self.trials = gui.add_markdown("")
+            self.export = gui.add_button("Export CSV")
+            self.export.on_click(self._export)
+            self.delete = gui.add_button("Delete this student's records", color="red")
+            self.delete.on_click(self._confirm_delete)
+
+    def show(self) -> None:
+        """Redraw the class table, the chosen student's curves and sessions."""
+        if not self.built:
+            return
+        rows = self.store.class_table()
+        lines = [
+            "| student | sessions | trials | latest Weber | accuracy | time |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in rows:
+            lines.append(
+                f"| {r.student} | {r.sessions} | {r.trials} | {_pct(r.latest_weber)} | "
+                f"{_pct(r.accuracy)} | {_secs(r.mean_time_s)} |"
+            )
+        self.table.content = "\n".join(lines) if rows else "No results stored yet."
+        names = tuple(r.student for r in rows) or ("-",)
+        if tuple(self.pick.options) != names:
+            self.pick.options = names
+        name = self.pick.value
+        sessions = self.store.sessions_of(name) if name != "-" else []
+        k = np.arange(1, len(sessions) + 1, dtype=float)
+        if len(sessions):
+            nan = float("nan")
+            weber = [100 * r.weber if r.weber is not None else nan for r in sessions]
+            acc = [100 * r.accuracy if r.accuracy is not None else nan for r in sessions]
+            tm = [r.mean_time_s if r.mean_time_s is not None else nan for r in sessions]
+            self.curves["weber"].data = (k, np.array(weber))
+            self.curves["accuracy"].data = (k, np.array(acc))
+            self.curves["time"].data = (k, np.array(tm))
+        labels = tuple(f"{i} {r.kind} (id {r.id})" for i, r in enumerate(sessions, 1)) or ("-",)
+        if tuple(self.session_pick.options) != labels:
+            self.session_pick.options = labels
+        self._sessions = sessions
+        self._show_trials()
+
+    def _show_trials(self) -> None:
+        value = self.session_pick.value
+        if value == "-" or not self._sessions:
+            self.trials.content = ""
+            return
+        sid = int(value.rsplit("id ", 1)[1].rstrip(")"))
+        rows = self.store.trials_of(sid)
+        lines = [
+            "| # | site | difference | answer | time | peak force |",
+            "|---|---|---|---|---|---|",
+        ]
+        for t in rows:
+            mark = "right" if t.correct else "wrong"
+            lines.append(
+                f"| {t.number} | {t.site} | {t.difference:.0%} | {t.answer} ({mark}) | "
+                f"{t.time_s:.1f} s | {t.peak_force_n:.2f} N |"
+            )
+        self.trials.content = "\n".join(lines)
+
+    def _export(self, event: viser.GuiEvent) -> None:
+        if event.client is None or not self.app.is_instructor(event.client):
+            return
+        name = self.pick.value
+        text = self.store.export_csv(None if name == "-" else name)
+        filename = "tchi-training.csv" if name == "-" else f"tchi-training-{name}.csv"
+        event.client.send_file_download(filename, text.encode(), save_immediately=True)
+
+    def _confirm_delete(self, event: viser.GuiEvent) -> None:
+        client = event.client
+        name = self.pick.value
+        if client is None or name == "-" or not self.app.is_instructor(client):
+            return
+        with client.gui.add_modal(f"Delete {name}?") as modal:
+            client.gui.add_markdown(
+                f"Every session and trial of **{name}** is deleted from {self.store.url}. "
+                "This cannot be undone."
+            )
+            yes = client.gui.add_button(f"Delete {name}", color="red")
+            no = client.gui.add_button("Cancel")
+
+            def delete(_) -> None:
+                modal.close()
+                n = self.store.delete_student(name)
+                client.add_notification("Deleted", f"{name}: {n} trials deleted.", color="yellow")
+                self.show()
+
+            yes.on_click(delete)
+            no.on_click(lambda _: modal.close())
+
+    def sync(self) -> None:
+        if self.built and self.app.trainer is not None and self.app.trainer.phase == "finished":
+            self.show()
+
+
+TRAINING_PANELS: tuple[type[Panel], ...] = (
+    TrainingPanel,
+    RolePanel,
+    ViewPanel,
+    ForcePanel,
+    DashboardPanel,
+)
+"""The training page: the task first, the instructor's dashboard last."""

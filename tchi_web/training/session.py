@@ -1,0 +1,348 @@
+"""A training session on the Virtual Haptic Back: trials, feedback, what the student did, score.
+
+`TrainingSession` is the task without a browser: ``next_trial`` hides a region of abnormal
+compliance at one of the 12 paraspinal sites (applied to ``session.pipeline``, a
+`HapticPipeline` a caller can step), ``observe`` follows the fingertip during the trial,
+``answer`` names a site and returns the `Feedback`, ``finish`` gives the `SessionResult`. With a
+store (`tchi_web.training.store`) every answered trial is written at once, so a session killed
+half-way keeps what was answered.
+
+Kinds: "practice" (adaptive difficulty, feedback after each answer, the true site shown after
+a wrong one), "test" (the fixed differences of `FixedSet`, no feedback: the pre- and post-test)
+and "demo" (the instructor picks site and difference).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+from tchi_web.core import ParameterError
+from tchi_web.haptics.render import Region
+from tchi_web.haptics.scene import HapticPipeline, HapticStep, Scene
+from tchi_web.training.adaptive import (
+    CEILING,
+    FLOOR,
+    METHODS,
+    Estimate,
+    FixedSet,
+    Method,
+    Procedure,
+    make_procedure,
+)
+
+if TYPE_CHECKING:
+    from tchi_web.training.store import Store
+
+__all__ = [
+    "KINDS",
+    "REGION_RADIUS_M",
+    "TOUCH_RADIUS_M",
+    "Feedback",
+    "Kind",
+    "SessionResult",
+    "TrainingSession",
+    "Trial",
+    "TrialResult",
+]
+
+Kind = Literal["practice", "test", "demo"]
+KINDS: tuple[Kind, ...] = ("practice", "test", "demo")
+REGION_RADIUS_M = 0.02
+"""Radius of the abnormal region, m (the sites are 45 mm apart along the spine, 63 mm across)."""
+TOUCH_RADIUS_M = 0.015
+"""A site counts as touched while the finger is in contact within this distance of it, m."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Trial:
+    """One trial: the hidden region's ``site`` (one of the 12 of ``assets/back.json``), its
+    compliance ``difference`` (fraction: stiffness × (1 + difference) at its centre, blending
+    to normal at `REGION_RADIUS_M`), its ``number`` (from 1) and ``started`` (Unix time, s)."""
+
+    number: int
+    site: str
+    difference: float
+    started: float
+
+    @property
+    def factor(self) -> float:
+        """The region's stiffness factor, 1 + difference."""
+        return 1.0 + self.difference
+
+
+@dataclass(frozen=True, kw_only=True)
+class Feedback:
+    """The answer to one trial. ``reveal``: practice and demo show whether it was right and,
+    after a wrong answer, the true site (a test shows nothing until the end)."""
+
+    correct: bool
+    answer: str
+    true_site: str
+    difference: float
+    elapsed_s: float
+    reveal: bool
+    finished: bool
+
+    @property
+    def message(self) -> str:
+        """What the student is told."""
+        if not self.reveal:
+            return "Answer recorded."
+        if self.correct:
+            return f"Correct: the region was at {self.true_site} ({self.difference:.0%} stiffer)."
+        return (
+            f"Not {self.answer}: the region was at {self.true_site} ({self.difference:.0%} "
+            "stiffer). Palpate it there, then go on."
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrialResult:
+    """What is kept of one answered trial (SI units).
+
+    Attributes:
+        number, site, difference, started: as in `Trial`.
+        answer, correct: the site named and whether it was the right one.
+        time_s: detection time, from the trial's start to the answer, s.
+        path_m: length of the fingertip's path during the trial, m.
+        peak_force_n, mean_force_n: peak and mean rendered force in contact, N.
+        touched: site -> time in contact within `TOUCH_RADIUS_M` of it, s.
+    """
+
+    number: int
+    site: str
+    difference: float
+    started: float
+    answer: str
+    correct: bool
+    time_s: float
+    path_m: float
+    peak_force_n: float
+    mean_force_n: float
+    touched: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SessionResult:
+    """A session's score: the Weber fraction (the 70.7% point, see `tchi_web.training.adaptive`)
+    and its 95% interval (None for a demo or before two answers), accuracy (fraction correct),
+    mean detection time (s) and the trials."""
+
+    student: str
+    kind: Kind
+    method: str
+    weber_fraction: float | None
+    weber_ci: tuple[float, float] | None
+    accuracy: float
+    mean_time_s: float
+    trials: list[TrialResult]
+    session_id: int | None = None
+
+
+class _Tracker:
+    """Follows the fingertip through one trial: path, forces in contact, sites touched."""
+
+    def __init__(self, sites: dict[str, np.ndarray]):
+        self.names = list(sites)
+        self.points = np.array([sites[n] for n in self.names])
+        self.path = 0.0
+        self.peak = 0.0
+        self.force_sum = 0.0
+        self.contact_s = 0.0
+        self.touched = np.zeros(len(self.names))
+        self._last: tuple[float, np.ndarray] | None = None
+
+    def observe(self, t: float, step: HapticStep) -> None:
+        x = np.asarray(step.position, dtype=float)
+        if self._last is None:
+            self._last = (t, x)
+            return
+        t0, x0 = self._last
+        dt = t - t0
+        if dt <= 0.0:
+            return
+        self.path += float(np.linalg.norm(x - x0))
+        self._last = (t, x)
+        if step.in_contact:
+            f = math.sqrt(sum(c * c for c in step.rendered))
+            self.peak = max(self.peak, f)
+            self.force_sum += f * dt
+            self.contact_s += dt
+            near = np.linalg.norm(self.points - np.asarray(step.proxy), axis=1) < TOUCH_RADIUS_M
+            self.touched[near] += dt
+
+    def touched_s(self) -> dict[str, float]:
+        return {
+            n: round(float(s), 4) for n, s in zip(self.names, self.touched, strict=True) if s > 0
+        }
+
+
+class TrainingSession:
+    """One student's session on a scene with the back.
+
+    Args:
+        scene: a loaded scene with the back (its 12 ``sites``); its regions are replaced.
+        student: the student's name or ID.
+        kind: "practice", "test" or "demo".
+        store: where results go (`open_store`); None keeps them in memory only.
+        seed: seeds the sites' order (and the test's order of differences).
+        method: the practice's adaptive procedure, "staircase" (default) or "quest".
+        max_trials: a practice session's most trials (the procedure may end sooner).
+
+    Raises:
+        ParameterError: no back in the scene, an empty student, an unknown kind or method.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        *,
+        student: str,
+        kind: Kind = "practice",
+        store: Store | None = None,
+        seed: int | None = None,
+        method: Method = "staircase",
+        max_trials: int = 40,
+    ):
+        if scene.anatomy is None or len(scene.anatomy.sites) != 12:
+            raise ParameterError("training needs a scene with the back and its 12 sites")
+        if not student.strip():
+            raise ParameterError("student must not be empty")
+        if kind not in KINDS:
+            raise ParameterError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+        if method not in METHODS:
+            raise ParameterError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        self.scene, self.student = scene, student.strip()
+        self.kind: Kind = kind
+        self.sites = {n: np.asarray(s["skin"], dtype=float) for n, s in scene.anatomy.sites.items()}
+        self.normals = {
+            n: np.asarray(s["normal"], dtype=float) for n, s in scene.anatomy.sites.items()
+        }
+        self.pipeline = HapticPipeline(scene)
+        self.rng = np.random.default_rng(seed)
+        self.procedure: Procedure | None
+        if kind == "test":
+            self.method = "fixed"
+            self.procedure = FixedSet(seed=seed)
+        elif kind == "practice":
+            self.method = method
+            options = {"max_trials": max_trials}
+            self.procedure = make_procedure(method, **options)
+        else:
+            self.method, self.procedure = "demo", None
+        self.results: list[TrialResult] = []
+        self.trial: Trial | None = None
+        self._tracker: _Tracker | None = None
+        self.store = store
+        self.session_id = (
+            store.start_session(self.student, kind, self.method) if store is not None else None
+        )
+        scene.set_regions([])
+
+    @property
+    def finished(self) -> bool:
+        """The procedure needs no more trials (a demo goes on until `finish`)."""
+        return self.procedure is not None and self.procedure.finished
+
+    def next_trial(self, *, site: str | None = None, difference: float | None = None) -> Trial:
+        """Hide the next region and start its clock. A demo takes the instructor's ``site`` and
+        ``difference`` (fraction); practice and test choose them."""
+        if self.trial is not None:
+            raise ParameterError("answer the current trial first")
+        if self.kind != "demo" and (site is not None or difference is not None):
+            raise ParameterError("only a demo takes a site and a difference")
+        if self.finished:
+            raise ParameterError("the session is finished")
+        if site is None:
+            site = str(self.rng.choice(list(self.sites)))
+        elif site not in self.sites:
+            raise ParameterError(f"site must be one of {', '.join(self.sites)}, got {site!r}")
+        if difference is None:
+            difference = 0.3 if self.procedure is None else self.procedure.next_difference
+        if not (math.isfinite(difference) and FLOOR <= difference <= CEILING):
+            raise ParameterError(f"difference must be in {FLOOR}..{CEILING}, got {difference}")
+        centre = tuple(float(c) for c in self.sites[site])
+        region = Region(centre=centre, radius=REGION_RADIUS_M, factor=1.0 + difference, name=site)  # type: ignore[arg-type]
+        self.scene.set_regions([region])
+        self.trial = Trial(
+            number=len(self.results) + 1,
+            site=site,
+            difference=float(difference),
+            started=time.time(),
+        )
+        self._tracker = _Tracker(self.sites)
+        return self.trial
+
+    def observe(self, t: float, step: HapticStep) -> None:
+        """Follow the fingertip (one rendered tick at time ``t``, s) during the trial."""
+        if self._tracker is not None:
+            self._tracker.observe(t, step)
+
+    def answer(self, site: str, elapsed_s: float) -> Feedback:
+        """The student names ``site`` after ``elapsed_s`` seconds; stored at once."""
+        trial, tracker = self.trial, self._tracker
+        if trial is None or tracker is None:
+            raise ParameterError("no trial is running: call next_trial first")
+        if site not in self.sites:
+            raise ParameterError(f"site must be one of {', '.join(self.sites)}, got {site!r}")
+        if not (math.isfinite(elapsed_s) and elapsed_s >= 0):
+            raise ParameterError(f"elapsed_s must be >= 0 s, got {elapsed_s}")
+        correct = site == trial.site
+        result = TrialResult(
+            number=trial.number,
+            site=trial.site,
+            difference=trial.difference,
+            started=trial.started,
+            answer=site,
+            correct=correct,
+            time_s=float(elapsed_s),
+            path_m=tracker.path,
+            peak_force_n=tracker.peak,
+            mean_force_n=tracker.force_sum / tracker.contact_s if tracker.contact_s > 0 else 0.0,
+            touched=tracker.touched_s(),
+        )
+        self.results.append(result)
+        if self.procedure is not None:
+            self.procedure.update(trial.difference, correct)
+        if self.store is not None and self.session_id is not None:
+            self.store.add_trial(self.session_id, result)
+        self.trial, self._tracker = None, None
+        return Feedback(
+            correct=correct,
+            answer=site,
+            true_site=trial.site,
+            difference=trial.difference,
+            elapsed_s=float(elapsed_s),
+            reveal=self.kind != "test",
+            finished=self.finished,
+        )
+
+    def estimate(self) -> Estimate | None:
+        """The Weber fraction so far (None for a demo)."""
+        return None if self.procedure is None else self.procedure.estimate()
+
+    def finish(self) -> SessionResult:
+        """End the session (an unanswered trial is dropped) and score it."""
+        self.trial, self._tracker = None, None
+        self.scene.set_regions([])
+        e = self.estimate()
+        n = len(self.results)
+        result = SessionResult(
+            student=self.student,
+            kind=self.kind,
+            method=self.method,
+            weber_fraction=None if e is None else e.weber,
+            weber_ci=None if e is None else (e.low, e.high),
+            accuracy=sum(r.correct for r in self.results) / n if n else 0.0,
+            mean_time_s=sum(r.time_s for r in self.results) / n if n else 0.0,
+            trials=list(self.results),
+            session_id=self.session_id,
+        )
+        if self.store is not None and self.session_id is not None:
+            self.store.finish_session(self.session_id, result)
+        return result

@@ -1,0 +1,419 @@
+"""The results store: students, sessions and trials in SQLite (default) or PostgreSQL.
+
+`open_store(url)` opens (and creates or migrates) a store: None means one SQLite file in the
+user's data directory (`default_url`), in WAL mode so that readers never block the writer; any
+SQLAlchemy URL otherwise, so that the stations of a lab write to one PostgreSQL server
+(``postgresql://user@host/db``, through psycopg 3). The schema is in ``docs/training-store.md``;
+its version is kept in the ``meta`` table and `MIGRATIONS` bring an older store up to date.
+
+Nothing is lost: each answered trial is committed on its own (a session killed half-way keeps
+what was answered), and writers on several stations at once each get their own rows.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import sqlalchemy as sa
+import sqlalchemy.event
+import sqlalchemy.exc
+from sqlalchemy.engine import Connection, Engine
+
+from tchi_web.core import TchiError
+from tchi_web.training.session import SessionResult, TrialResult
+
+__all__ = [
+    "MIGRATIONS",
+    "SCHEMA_VERSION",
+    "SessionRow",
+    "Store",
+    "StoreError",
+    "StudentRow",
+    "default_url",
+    "open_store",
+]
+
+SCHEMA_VERSION = 1
+"""The schema this code writes; `MIGRATIONS` bring older stores to it."""
+MIGRATIONS: dict[int, Callable[[Connection], None]] = {}
+"""version -> the step that takes a store from version - 1 to it (none yet: version 1 is the
+first)."""
+
+
+class StoreError(TchiError):
+    """The store cannot be opened or used (bad URL, unreachable server, newer schema)."""
+
+
+metadata = sa.MetaData()
+meta = sa.Table(
+    "meta",
+    metadata,
+    sa.Column("key", sa.String(64), primary_key=True),
+    sa.Column("value", sa.String(256), nullable=False),
+)
+students = sa.Table(
+    "students",
+    metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("name", sa.String(200), nullable=False, unique=True),
+    sa.Column("created", sa.Float, nullable=False),
+)
+sessions = sa.Table(
+    "sessions",
+    metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("student_id", sa.Integer, sa.ForeignKey("students.id"), nullable=False, index=True),
+    sa.Column("kind", sa.String(16), nullable=False),
+    sa.Column("method", sa.String(16), nullable=False),
+    sa.Column("station", sa.String(200), nullable=False),
+    sa.Column("started", sa.Float, nullable=False),
+    sa.Column("finished", sa.Float),
+    sa.Column("weber", sa.Float),
+    sa.Column("weber_low", sa.Float),
+    sa.Column("weber_high", sa.Float),
+    sa.Column("accuracy", sa.Float),
+    sa.Column("mean_time_s", sa.Float),
+)
+trials = sa.Table(
+    "trials",
+    metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("session_id", sa.Integer, sa.ForeignKey("sessions.id"), nullable=False, index=True),
+    sa.Column("number", sa.Integer, nullable=False),
+    sa.Column("site", sa.String(32), nullable=False),
+    sa.Column("difference", sa.Float, nullable=False),
+    sa.Column("answer", sa.String(32), nullable=False),
+    sa.Column("correct", sa.Boolean, nullable=False),
+    sa.Column("time_s", sa.Float, nullable=False),
+    sa.Column("path_m", sa.Float, nullable=False),
+    sa.Column("peak_force_n", sa.Float, nullable=False),
+    sa.Column("mean_force_n", sa.Float, nullable=False),
+    sa.Column("touched", sa.Text, nullable=False),
+    sa.Column("started", sa.Float, nullable=False),
+    sa.UniqueConstraint("session_id", "number"),
+)
+
+
+def default_url() -> str:
+    """SQLite in ``$TCHI_WEB_DATA`` (else ``$XDG_DATA_HOME/tchi-web``, else
+    ``~/.local/share/tchi-web``): ``training.db``."""
+    folder = os.environ.get("TCHI_WEB_DATA")
+    if not folder:
+        base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+        folder = str(Path(base) / "tchi-web")
+    return f"sqlite:///{Path(folder) / 'training.db'}"
+
+
+@dataclass(frozen=True)
+class StudentRow:
+    """One line of the class table: sessions, latest Weber fraction (fraction, None before a
+    scored session), accuracy (fraction of all trials correct), mean detection time, s."""
+
+    student: str
+    sessions: int
+    trials: int
+    latest_weber: float | None
+    accuracy: float | None
+    mean_time_s: float | None
+
+
+@dataclass(frozen=True)
+class SessionRow:
+    """One session of a student, for the learning curves (fractions and s; None when not
+    scored, e.g. a session stopped before its end)."""
+
+    id: int
+    kind: str
+    method: str
+    started: float
+    finished: float | None
+    weber: float | None
+    weber_low: float | None
+    weber_high: float | None
+    accuracy: float | None
+    mean_time_s: float | None
+    trials: int
+
+
+class Store:
+    """A results store on one SQLAlchemy engine (see `open_store`)."""
+
+    def __init__(self, engine: Engine, *, station: str = ""):
+        self.engine = engine
+        self.station = station or os.uname().nodename
+
+    @property
+    def url(self) -> str:
+        return self.engine.url.render_as_string(hide_password=True)
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    # ------------------------------------------------------------------ writing
+    def student_id(self, name: str, conn: Connection) -> int:
+        """The id of student ``name``, created on first use (safe with concurrent stations)."""
+        row = conn.execute(sa.select(students.c.id).where(students.c.name == name)).first()
+        if row is not None:
+            return int(row[0])
+        try:
+            with conn.begin_nested():
+                result = conn.execute(students.insert().values(name=name, created=time.time()))
+                return int(result.inserted_primary_key[0])  # type: ignore[index]
+        except sqlalchemy.exc.IntegrityError:  # another station created it meanwhile
+            row = conn.execute(sa.select(students.c.id).where(students.c.name == name)).first()
+            assert row is not None
+            return int(row[0])
+
+    def start_session(self, student: str, kind: str, method: str) -> int:
+        """A new session of ``student``; returns its id."""
+        with self.engine.begin() as conn:
+            sid = self.student_id(student, conn)
+            result = conn.execute(
+                sessions.insert().values(
+                    student_id=sid,
+                    kind=kind,
+                    method=method,
+                    station=self.station,
+                    started=time.time(),
+                )
+            )
+            return int(result.inserted_primary_key[0])  # type: ignore[index]
+
+    def add_trial(self, session_id: int, trial: TrialResult) -> None:
+        """Write one answered trial (committed at once)."""
+        with self.engine.begin() as conn:
+            conn.execute(
+                trials.insert().values(
+                    session_id=session_id,
+                    number=trial.number,
+                    site=trial.site,
+                    difference=trial.difference,
+                    answer=trial.answer,
+                    correct=trial.correct,
+                    time_s=trial.time_s,
+                    path_m=trial.path_m,
+                    peak_force_n=trial.peak_force_n,
+                    mean_force_n=trial.mean_force_n,
+                    touched=json.dumps(trial.touched, sort_keys=True),
+                    started=trial.started,
+                )
+            )
+
+    def finish_session(self, session_id: int, result: SessionResult) -> None:
+        """Score a session."""
+        low, high = result.weber_ci or (None, None)
+        with self.engine.begin() as conn:
+            conn.execute(
+                sessions.update()
+                .where(sessions.c.id == session_id)
+                .values(
+                    finished=time.time(),
+                    weber=result.weber_fraction,
+                    weber_low=low,
+                    weber_high=high,
+                    accuracy=result.accuracy,
+                    mean_time_s=result.mean_time_s,
+                )
+            )
+
+    def delete_student(self, name: str) -> int:
+        """Delete a student and all their sessions and trials; returns the trials deleted."""
+        with self.engine.begin() as conn:
+            row = conn.execute(sa.select(students.c.id).where(students.c.name == name)).first()
+            if row is None:
+                raise StoreError(f"no student {name!r} in the store")
+            own = sa.select(sessions.c.id).where(sessions.c.student_id == row[0])
+            n = conn.execute(trials.delete().where(trials.c.session_id.in_(own))).rowcount
+            conn.execute(sessions.delete().where(sessions.c.student_id == row[0]))
+            conn.execute(students.delete().where(students.c.id == row[0]))
+            return int(n)
+
+    # ------------------------------------------------------------------ reading
+    def students(self) -> list[str]:
+        with self.engine.connect() as conn:
+            return list(
+                conn.execute(sa.select(students.c.name).order_by(students.c.name)).scalars()
+            )
+
+    def class_table(self) -> list[StudentRow]:
+        """Every student: sessions, trials, latest Weber fraction, accuracy, mean time."""
+        per_trial = (
+            sa.select(
+                sessions.c.student_id.label("sid"),
+                sa.func.count(trials.c.id).label("n"),
+                sa.func.avg(sa.case((trials.c.correct, 1.0), else_=0.0)).label("accuracy"),
+                sa.func.avg(trials.c.time_s).label("time"),
+            )
+            .join(trials, trials.c.session_id == sessions.c.id)
+            .group_by(sessions.c.student_id)
+            .subquery()
+        )
+        per_session = (
+            sa.select(sessions.c.student_id.label("sid"), sa.func.count().label("n"))
+            .group_by(sessions.c.student_id)
+            .subquery()
+        )
+        ranked = sa.select(
+            sessions.c.student_id.label("sid"),
+            sessions.c.weber,
+            sa.func.row_number()
+            .over(partition_by=sessions.c.student_id, order_by=sessions.c.started.desc())
+            .label("k"),
+        ).where(sessions.c.weber.is_not(None))
+        latest = ranked.subquery()
+        query = (
+            sa.select(
+                students.c.name,
+                sa.func.coalesce(per_session.c.n, 0),
+                sa.func.coalesce(per_trial.c.n, 0),
+                latest.c.weber,
+                per_trial.c.accuracy,
+                per_trial.c.time,
+            )
+            .outerjoin(per_session, per_session.c.sid == students.c.id)
+            .outerjoin(per_trial, per_trial.c.sid == students.c.id)
+            .outerjoin(latest, (latest.c.sid == students.c.id) & (latest.c.k == 1))
+            .order_by(students.c.name)
+        )
+        with self.engine.connect() as conn:
+            return [StudentRow(*row) for row in conn.execute(query)]
+
+    def sessions_of(self, student: str) -> list[SessionRow]:
+        """A student's sessions, oldest first (with their trial counts)."""
+        n = (
+            sa.select(trials.c.session_id, sa.func.count().label("n"))
+            .group_by(trials.c.session_id)
+            .subquery()
+        )
+        query = (
+            sa.select(
+                sessions.c.id,
+                sessions.c.kind,
+                sessions.c.method,
+                sessions.c.started,
+                sessions.c.finished,
+                sessions.c.weber,
+                sessions.c.weber_low,
+                sessions.c.weber_high,
+                sessions.c.accuracy,
+                sessions.c.mean_time_s,
+                sa.func.coalesce(n.c.n, 0),
+            )
+            .join(students, students.c.id == sessions.c.student_id)
+            .outerjoin(n, n.c.session_id == sessions.c.id)
+            .where(students.c.name == student)
+            .order_by(sessions.c.started, sessions.c.id)
+        )
+        with self.engine.connect() as conn:
+            return [SessionRow(*row) for row in conn.execute(query)]
+
+    def trials_of(self, session_id: int) -> list[TrialResult]:
+        """A session's answered trials, in order."""
+        query = trials.select().where(trials.c.session_id == session_id).order_by(trials.c.number)
+        with self.engine.connect() as conn:
+            return [_trial(row) for row in conn.execute(query).mappings()]
+
+    def export_csv(self, student: str | None = None) -> str:
+        """Every trial (of one student, or all) as CSV, one row per trial, SI units."""
+        query = (
+            sa.select(
+                students.c.name.label("student"),
+                sessions.c.id.label("session"),
+                sessions.c.kind,
+                sessions.c.method,
+                sessions.c.station,
+                *[c for c in trials.c if c.name not in ("id", "session_id")],
+            )
+            .join(sessions, sessions.c.id == trials.c.session_id)
+            .join(students, students.c.id == sessions.c.student_id)
+            .order_by(students.c.name, sessions.c.started, trials.c.number)
+        )
+        if student is not None:
+            query = query.where(students.c.name == student)
+        out = io.StringIO()
+        writer = csv.writer(out)
+        with self.engine.connect() as conn:
+            result = conn.execute(query)
+            writer.writerow(result.keys())
+            writer.writerows(result)
+        return out.getvalue()
+
+
+def _trial(row) -> TrialResult:
+    return TrialResult(
+        number=row["number"],
+        site=row["site"],
+        difference=row["difference"],
+        started=row["started"],
+        answer=row["answer"],
+        correct=bool(row["correct"]),
+        time_s=row["time_s"],
+        path_m=row["path_m"],
+        peak_force_n=row["peak_force_n"],
+        mean_force_n=row["mean_force_n"],
+        touched=json.loads(row["touched"]),
+    )
+
+
+def _sqlite_pragmas(dbapi_connection, _record) -> None:
+    cursor = dbapi_connection.cursor()
+    cursor.execute("PRAGMA journal_mode=WAL")
+    cursor.execute("PRAGMA busy_timeout=30000")
+    cursor.execute("PRAGMA synchronous=NORMAL")
+    cursor.close()
+
+
+def open_store(url: str | None = None, *, station: str = "") -> Store:
+    """Open the store at ``url`` (an SQLAlchemy URL; None: `default_url`), creating its
+    tables on first use and migrating an older schema.
+
+    Raises:
+        StoreError: a bad URL, a server that does not answer, or a schema newer than this code.
+    """
+    url = url or default_url()
+    if url.startswith(("postgresql://", "postgres://")):
+        url = "postgresql+psycopg://" + url.split("://", 1)[1]
+    try:
+        parsed = sa.make_url(url)
+    except sqlalchemy.exc.ArgumentError:
+        raise StoreError(f"store URL {url!r} is not an SQLAlchemy URL") from None
+    if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
+        Path(parsed.database).expanduser().parent.mkdir(parents=True, exist_ok=True)
+    try:
+        engine = sa.create_engine(parsed, pool_pre_ping=True)
+    except (sqlalchemy.exc.ArgumentError, ImportError) as exc:
+        raise StoreError(f"store URL {url!r}: {exc}") from None
+    if engine.dialect.name == "sqlite":
+        sqlalchemy.event.listen(engine, "connect", _sqlite_pragmas)
+    try:
+        _migrate(engine)
+    except sqlalchemy.exc.OperationalError as exc:
+        engine.dispose()
+        reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
+        raise StoreError(f"store {parsed.render_as_string(hide_password=True)}: {reason}") from None
+    return Store(engine, station=station)
+
+
+def _migrate(engine: Engine) -> None:
+    with engine.begin() as conn:
+        if not sa.inspect(conn).has_table("meta"):
+            metadata.create_all(conn)
+            conn.execute(meta.insert().values(key="schema_version", value=str(SCHEMA_VERSION)))
+            return
+        row = conn.execute(sa.select(meta.c.value).where(meta.c.key == "schema_version")).first()
+        version = int(row[0]) if row else 0
+        if version > SCHEMA_VERSION:
+            raise StoreError(
+                f"the store's schema is version {version}, newer than this tchi-web's "
+                f"({SCHEMA_VERSION}): upgrade tchi-web"
+            )
+        for v in range(version + 1, SCHEMA_VERSION + 1):
+            MIGRATIONS[v](conn)
+            conn.execute(meta.update().where(meta.c.key == "schema_version").values(value=str(v)))

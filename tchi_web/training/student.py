@@ -1,0 +1,185 @@
+"""A simulated student: palpates through the real pipeline, perceives with noise, answers.
+
+`SimulatedStudent` presses each of the 12 sites ``press_m`` deep along its normal through
+``session.pipeline`` (as a finger would), reads the rendered force along the normal and so a
+stiffness k = F / depth, perceives it with multiplicative noise k·exp(σ·ε), ε ~ N(0, 1), and,
+as an osteopath compares the two sides of the spine, takes the level whose left/right ratio is
+most unequal and answers its stiffer side. σ is set so that the student's Weber fraction (the
+70.7% point of `tchi_web.training.adaptive`) is ``weber``: `noise_for_weber` finds it from the
+exact probability of that decision (`correct_probability`), which is also the direct
+Monte-Carlo-free check of what the pipeline gives.
+
+Learning: a student's Weber fraction goes geometrically from ``weber`` to ``final_weber`` over
+``sessions`` practice sessions (`weber_in_session`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from tchi_web.core import ParameterError
+from tchi_web.training.adaptive import CRITERION, LAPSE, Method
+from tchi_web.training.session import SessionResult, TrainingSession
+
+__all__ = [
+    "SimulatedStudent",
+    "correct_probability",
+    "noise_for_weber",
+    "run_course",
+]
+
+_ERF = np.frompyfunc(math.erf, 1, 1)
+PAIRS = 6
+"""Levels (T2..T12) of left/right site pairs."""
+APPROACH_M = 0.01
+"""The student starts each press this far off the skin, m."""
+PRESS_STEPS = 12
+HOLD_STEPS = 3
+"""Ticks held at full depth before reading the force: the tissue's damping then adds nothing."""
+TICK_S = 0.001
+
+
+def correct_probability(difference, sigma: float):
+    """P(correct) of the pairwise decision at ``difference`` with perceptual noise ``sigma``
+    (without lapses): the abnormal pair's log ratio r ~ N(log(1 + Δ), 2σ²) must be the largest
+    in size of the six and positive; the other five are N(0, 2σ²)."""
+    d = np.atleast_1d(np.asarray(difference, dtype=float))
+    s = math.sqrt(2.0) * sigma
+    r = np.linspace(0.0, np.log1p(d.max()) + 8 * s, 4001)
+    others = np.asarray(_ERF(r / (s * math.sqrt(2.0))), dtype=float) ** (
+        PAIRS - 1
+    )  # P(|N(0, s²)| < r)
+    mu = np.log1p(d)[:, None]
+    density = np.exp(-0.5 * ((r[None, :] - mu) / s) ** 2) / (s * math.sqrt(2.0 * math.pi))
+    p = np.trapezoid(density * others[None, :], r, axis=1)
+    return p if np.ndim(difference) else float(p[0])
+
+
+@lru_cache(maxsize=256)
+def noise_for_weber(weber: float) -> float:
+    """σ for which the student (with `LAPSE`) is correct `CRITERION` of the time at ``weber``."""
+    if not 0.005 <= weber <= 2.0:
+        raise ParameterError(f"weber must be in 0.005..2, got {weber}")
+    target = (CRITERION - LAPSE / 12) / (1 - LAPSE)
+    low, high = 1e-4, 5.0  # P(correct) falls as σ grows: bisect
+    for _ in range(60):
+        mid = 0.5 * (low + high)
+        low, high = (mid, high) if correct_probability(weber, mid) > target else (low, mid)
+    return 0.5 * (low + high)
+
+
+@dataclass
+class SimulatedStudent:
+    """A student with Weber fraction ``weber`` (fraction) that learns to ``final_weber``.
+
+    Args:
+        weber: the Weber fraction at the first session.
+        final_weber: at the last of ``sessions`` practice sessions (None: no learning).
+        press_m: how deep each site is pressed, m.
+        seed: the student's perceptual noise and lapses.
+        perceive: "pipeline" palpates through the rendering; "ideal" perceives the region's
+            true stiffness factor directly (fast, for cohorts).
+    """
+
+    weber: float
+    final_weber: float | None = None
+    sessions: int = 6
+    press_m: float = 0.008
+    seed: int | None = None
+    perceive: str = "pipeline"
+
+    def __post_init__(self) -> None:
+        if self.perceive not in ("pipeline", "ideal"):
+            raise ParameterError(f"perceive must be pipeline or ideal, got {self.perceive!r}")
+        noise_for_weber(self.weber)
+        self.rng = np.random.default_rng(self.seed)
+        self.session_index = 0
+        self.clock_s = 0.0  # the student's own clock, s: ticks are never repeated
+
+    def weber_in_session(self, k: int) -> float:
+        """The Weber fraction in practice session ``k`` (0-based; tests use the nearest)."""
+        if self.final_weber is None or self.sessions <= 1:
+            return self.weber
+        f = min(max(k, 0), self.sessions - 1) / (self.sessions - 1)
+        return self.weber * (self.final_weber / self.weber) ** f
+
+    def stiffness(self, session: TrainingSession, site: str) -> float:
+        """Press ``site`` through ``session.pipeline``: rendered force / depth, N/m."""
+        skin, normal = session.sites[site], session.normals[site]
+        pipe = session.pipeline
+        start = skin + APPROACH_M * normal
+        pipe.reset(start)
+        t = self.clock_s
+        force = 0.0
+        for k in range(PRESS_STEPS + HOLD_STEPS + 1):
+            depth = -APPROACH_M + (APPROACH_M + self.press_m) * min(k / PRESS_STEPS, 1.0)
+            x = skin - depth * normal
+            step = pipe.step(t, x)
+            session.observe(t, step)
+            force = float(np.dot(step.rendered, normal))
+            t += TICK_S
+        self.clock_s = t + TICK_S
+        return force / self.press_m
+
+    def palpate_and_answer(self, session: TrainingSession, weber: float) -> str:
+        """Palpate every site (or perceive them ideally) and name the most different one."""
+        sigma = noise_for_weber(weber)
+        names = list(session.sites)
+        if self.perceive == "pipeline":
+            k = np.array([self.stiffness(session, n) for n in names])
+        else:
+            trial = session.trial
+            assert trial is not None
+            k = np.array([trial.factor if n == trial.site else 1.0 for n in names])
+        if self.rng.random() < LAPSE:
+            return str(self.rng.choice(names))
+        felt = np.log(np.maximum(k, 1e-9)) + sigma * self.rng.standard_normal(len(k))
+        by_level: dict[str, dict[str, float]] = {}
+        for n, v in zip(names, felt, strict=True):
+            level, side = n.split(" ")
+            by_level.setdefault(level, {})[side] = v
+        level = max(by_level, key=lambda lv: abs(by_level[lv]["left"] - by_level[lv]["right"]))
+        sides = by_level[level]
+        return f"{level} {'left' if sides['left'] > sides['right'] else 'right'}"
+
+    def do_session(self, session: TrainingSession, *, weber: float | None = None) -> SessionResult:
+        """Every trial of ``session`` to the end; detection time grows with the palpation."""
+        w = self.weber_in_session(self.session_index) if weber is None else weber
+        while not session.finished:
+            session.next_trial()
+            answer = self.palpate_and_answer(session, w)
+            elapsed = float(8.0 + 4.0 * w / 0.1 * self.rng.uniform(0.7, 1.3))
+            session.answer(answer, elapsed)
+        return session.finish()
+
+
+def run_course(
+    scene,
+    student: SimulatedStudent,
+    *,
+    name: str,
+    store=None,
+    seed: int = 0,
+    method: Method = "staircase",
+) -> list[SessionResult]:
+    """A pre-test, ``student.sessions`` practice sessions, a post-test (the VHB study's course).
+
+    The pre-test is taken at the first session's Weber fraction, the post-test at the last's.
+    """
+    results = []
+    first, last = student.weber_in_session(0), student.weber_in_session(student.sessions - 1)
+    pre = TrainingSession(scene, student=name, kind="test", store=store, seed=seed)
+    results.append(student.do_session(pre, weber=first))
+    for k in range(student.sessions):
+        student.session_index = k
+        s = TrainingSession(
+            scene, student=name, kind="practice", store=store, seed=seed + k + 1, method=method
+        )
+        results.append(student.do_session(s))
+    post = TrainingSession(scene, student=name, kind="test", store=store, seed=seed + 99)
+    results.append(student.do_session(post, weber=last))
+    return results

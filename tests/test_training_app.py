@@ -1,0 +1,155 @@
+"""Palpation training in a real browser (Debian's chromium) against a real viser server, and
+``tchi-web train`` from the command line."""
+
+import json
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+from webpage import SHOTS, TOKEN, free_port, input_for, open_page, unlock, wait_for
+
+from tchi_web.app.server import TchiApp
+from tchi_web.app.training import TRAINING_PANELS, TRUTH_GREEN, WRONG_RED
+from tchi_web.haptics.scene import SCENES
+from tchi_web.training import open_store
+
+
+@pytest.fixture(scope="module")
+def trainer_app(tmp_path_factory):
+    url = f"sqlite:///{tmp_path_factory.mktemp('store') / 'training.db'}"
+    app = TchiApp(
+        SCENES / "back.toml",
+        device="sim",
+        port=free_port(),
+        instructor_token=TOKEN,
+        store=open_store(url),
+        panels=TRAINING_PANELS,
+    )
+    app.start()
+    yield app
+    app.stop()
+
+
+def site_button(page, site):
+    level, side = site.split(" ")
+    row = page.locator("div.mantine-Flex-root", has=page.locator(f"label:text-is('{level}')"))
+    return row.get_by_role("button", name=side, exact=True)
+
+
+def test_a_student_trains_by_clicking_and_sees_feedback(browser, trainer_app):
+    app = trainer_app
+    trainer = app.trainer
+    page = open_page(browser, app.url)
+    input_for(page, "Name or ID").fill("alice", timeout=60000)
+    page.get_by_role("button", name="Start").click(timeout=60000)
+    wait_for(lambda: trainer.phase == "trial", timeout=30, what="the first trial running")
+    page.get_by_text("find the stiffer region").wait_for(timeout=60000)
+    first = trainer.session.trial
+    assert first.difference == pytest.approx(0.6)  # obvious first
+    assert app.scene.regions[0].name == first.site
+    wait_for(lambda: app.loop.state is not None, what="the loop")
+    site_button(page, first.site).click(timeout=60000)
+    page.get_by_text(f"Correct: the region was at {first.site}").wait_for(timeout=60000)
+    assert tuple(trainer.markers[first.site].color) == TRUTH_GREEN
+    page.get_by_role("button", name="Next trial").click(timeout=60000)
+    wait_for(lambda: trainer.phase == "trial", timeout=30, what="the second trial")
+    second = trainer.session.trial
+    wrong = next(s for s in trainer.markers if s != second.site)
+    site_button(page, wrong).click(timeout=60000)
+    page.get_by_text(f"Not {wrong}: the region was at {second.site}").wait_for(timeout=60000)
+    assert tuple(trainer.markers[second.site].color) == TRUTH_GREEN
+    assert tuple(trainer.markers[wrong].color) == WRONG_RED
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SHOTS / "training_feedback.png"))
+    assert trainer.phase == "feedback"  # it waits for the true site to be palpated, or Next
+    # The student palpates the true site: the hand presses it, the trial moves on by itself.
+    mark = app.scene.anatomy.sites[second.site]
+    press = np.array(mark["skin"]) - 0.006 * np.array(mark["normal"])
+    app.set_fingertip(press)
+    wait_for(lambda: trainer.phase in ("waiting", "trial"), timeout=30, what="palpated: next")
+    app.set_fingertip(np.array(mark["skin"]) + 0.03 * np.array(mark["normal"]))
+    rows = trainer.store.sessions_of("alice")
+    assert len(rows) == 1 and rows[0].trials == 2
+    trials = trainer.store.trials_of(rows[0].id)
+    assert [t.correct for t in trials] == [True, False] and trials[1].answer == wrong
+    page.get_by_role("button", name="Stop the session").click(timeout=60000)
+    page.get_by_text("Session finished").wait_for(timeout=60000)
+    page.get_by_text("Your results").wait_for(timeout=60000)
+    assert app.scene.regions == []
+
+
+def test_the_dashboard_is_for_instructors_and_draws_the_learning_curves(browser, trainer_app):
+    app = trainer_app
+    store = app.trainer.store
+    from tchi_web.haptics.scene import load_scene
+    from tchi_web.training import SimulatedStudent, run_course
+
+    run_course(
+        load_scene("back.toml"),
+        SimulatedStudent(0.3, 0.15, sessions=3, perceive="ideal", seed=4),
+        name="bob",
+        store=store,
+        seed=4,
+    )
+    viewer = open_page(browser, app.url)
+    viewer.get_by_text("Unlock the instructor role to see the class's results.").wait_for(
+        timeout=60000
+    )
+    assert viewer.get_by_text("latest Weber").count() == 0
+    site_button(viewer, "T6 left").click(timeout=60000)  # not this browser's session
+    viewer.get_by_text("Only the browser that started the session").wait_for(timeout=60000)
+    page = open_page(browser, app.url)
+    unlock(page)
+    page.get_by_text("latest Weber").wait_for(timeout=60000)
+    assert page.get_by_role("cell", name="bob", exact=True).count() == 1
+    page.locator("label:text-is('Student')").first.wait_for(timeout=30000)
+    panel = next(p for p in app.panels[max(app.panels)] if type(p).__name__ == "DashboardPanel")
+    panel.pick.value = "bob"
+    wait_for(lambda: len(panel.curves["weber"].data[0]) == 5, what="bob's five sessions")
+    weber = panel.curves["weber"].data[1]
+    assert weber[-1] < weber[0]  # he learned
+    canvases = page.locator(".uplot canvas")
+    wait_for(lambda: canvases.count() >= 3, timeout=60, what="three uPlot charts")
+    page.wait_for_timeout(1500)
+    drawn = page.evaluate(
+        """() => [...document.querySelectorAll('.uplot canvas')].map(c => {
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; })"""
+    )
+    assert sum(1 for n in drawn if n > 200) >= 3, drawn
+    page.screenshot(path=str(SHOTS / "training_dashboard.png"), full_page=True)
+    with page.expect_download(timeout=60000) as download:
+        page.get_by_role("button", name="Export CSV").click(timeout=60000)
+    with open(download.value.path()) as f:
+        text = f.read().splitlines()
+    assert text[0].startswith("student,session") and all(r.startswith("bob,") for r in text[1:])
+    page.get_by_role("button", name="Delete this student's records").click(timeout=60000)
+    page.get_by_role("button", name="Delete bob").click(timeout=60000)
+    wait_for(lambda: "bob" not in store.students(), what="bob deleted")
+
+
+def test_train_simulates_a_course_into_the_store(cli, tmp_path):
+    url = f"sqlite:///{tmp_path / 'course.db'}"
+    run = cli(
+        "train",
+        "--simulate-student",
+        "weber=0.2,seed=3",
+        "--sessions",
+        "2",
+        "--store",
+        url,
+        "--json",
+    )
+    assert run.rc == 0, run.err
+    out = run.json()
+    assert [s["kind"] for s in out["sessions"]] == ["test", "practice", "practice", "test"]
+    assert all(0.05 < s["weber_fraction"] < 0.6 for s in out["sessions"])
+    engine = sa.create_engine(url)
+    with engine.connect() as conn:
+        n = conn.execute(sa.text("SELECT count(*) FROM trials")).scalar()
+    assert n == sum(s["trials"] for s in out["sessions"])
+    bad = cli("train", "--simulate-student", "weber=abc")
+    assert bad.rc == 2 and "weber" in bad.err and len(bad.err.strip().splitlines()) == 1
+    bad = cli("train", "--store", "nope://x", "--port", str(free_port()))
+    assert bad.rc == 2 and "nope" in bad.err and "Traceback" not in bad.err
+    assert json.loads(json.dumps(out))  # plain JSON
