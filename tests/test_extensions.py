@@ -31,7 +31,7 @@ def examples(tmp_path_factory) -> dict:
     that the servo process can import them too): title -> the module."""
     text = (ROOT / "README.md").read_text()
     blocks = re.findall(r"```py\n(# Example: [^\n]*\n.*?)```", text, flags=re.S)
-    assert len(blocks) == 3, "the README shows a transport, an object type and a panel"
+    assert len(blocks) == 4, "the README shows training, a transport, an object type, a panel"
     folder = tmp_path_factory.mktemp("readme_examples")
     sys.path.insert(0, str(folder))
     modules = {}
@@ -40,6 +40,13 @@ def examples(tmp_path_factory) -> dict:
         title = block.splitlines()[0].removeprefix("# Example: ")
         modules[title] = importlib.import_module(f"readme_example_{k}")
     return modules
+
+
+def test_the_training_example_scores_a_session(examples):
+    example = examples["a simulated student's practice session, scored"]
+    assert example.feedback.correct and example.feedback.message.startswith("Correct")
+    assert 0.02 <= example.result.weber_fraction <= 1.0
+    assert example.result.trials[0].site == example.trial.site
 
 
 def ball_scene(tmp_path):
