@@ -613,6 +613,12 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument("--instructor-token", default=None, help="unlocks the dashboard")
     p.add_argument(
+        "--method",
+        choices=("staircase", "quest"),
+        default="staircase",
+        help="the practice's adaptive procedure (default staircase; quest needs the quest extra)",
+    )
+    p.add_argument(
         "--simulate-student",
         default=None,
         metavar="weber=W[,final=F][,name=N][,seed=S]",
@@ -649,7 +655,7 @@ def _train(args: argparse.Namespace) -> int:
         store = open_store(args.store)
         if args.device is None:
             args.device = "sim"
-        return _serve(args, "train", store=store, panels=TRAINING_PANELS)
+        return _serve(args, "train", store=store, panels=TRAINING_PANELS, method=args.method)
     options = _student_options(args.simulate_student)
     if not 1 <= args.sessions <= 100:
         raise UsageError(f"tchi-web train: --sessions must be 1-100, got {args.sessions}")
@@ -673,7 +679,7 @@ def _train(args: argparse.Namespace) -> int:
     student = SimulatedStudent(weber, final, sessions=args.sessions, seed=seed)
     name = options.get("name", f"simulated weber={weber:g}")
     store = open_store(args.store)
-    results = run_course(scene, student, name=name, store=store, seed=seed)
+    results = run_course(scene, student, name=name, store=store, seed=seed, method=args.method)
     rows = [
         {
             "session_id": r.session_id,

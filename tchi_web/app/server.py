@@ -53,6 +53,7 @@ from tchi_web.devices.process import (
 from tchi_web.devices.recording import Mode
 from tchi_web.devices.registry import parse_device_uri
 from tchi_web.haptics.scene import Scene, load_scene
+from tchi_web.training.adaptive import Method
 from tchi_web.training.store import Store
 
 __all__ = ["PAPER_POSE_LENGTHS", "History", "TchiApp"]
@@ -95,7 +96,8 @@ class TchiApp:
         mode: servo control mode.
         panels: the GUI panel classes of every browser, top to bottom.
         store: a training results store: the app then runs palpation training (`Trainer`;
-            give ``panels=TRAINING_PANELS`` for the training page).
+            give ``panels=TRAINING_PANELS`` for the training page), its practice's adaptive
+            ``method`` ("staircase" or "quest").
     """
 
     def __init__(
@@ -110,6 +112,7 @@ class TchiApp:
         mode: Mode = "force",
         panels: Sequence[type[Panel]] = DEFAULT_PANELS,
         store: Store | None = None,
+        method: Method = "staircase",
     ):
         self.scene: Scene = load_scene(scene_path)
         self.token = instructor_token or secrets.token_urlsafe(9)
@@ -150,7 +153,7 @@ class TchiApp:
         )
         if self.view.target is not None:
             self.view.target.on_update(self._target_moved)
-        self.trainer = None if store is None else Trainer(self, store)
+        self.trainer = None if store is None else Trainer(self, store, method=method)
         self.server.on_client_connect(self._client_connected)
         self.server.on_client_disconnect(self._client_left)
         self._workers = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tchi-workspace")

@@ -59,10 +59,11 @@ def _node(site: str) -> str:
 class Trainer:
     """The station's training state, shared by every browser (see the module docstring)."""
 
-    def __init__(self, app: TchiApp, store: Store):
+    def __init__(self, app: TchiApp, store: Store, *, method: Method = "staircase"):
         if app.scene.anatomy is None:
             raise TchiError("training needs a scene with the back (scenes/back.toml)")
         self.app, self.store = app, store
+        self.method: Method = method
         self.session: TrainingSession | None = None
         self.client_id: int | None = None  # the browser of the running session's student
         self.phase: Phase = "idle"
@@ -231,7 +232,11 @@ class Trainer:
             return head + f", {elapsed:.0f} s: find the stiffer region and name its site."
         fb = self.feedback
         assert fb is not None
-        tail = "Press **Next trial**." if fb.correct else "Palpate it, or press **Next trial**."
+        tail = (
+            "Press **Next trial**."
+            if fb.correct
+            else "Palpate it there (green) to go on, or press **Next trial**."
+        )
         return f"{head}: {fb.message} {tail}"
 
     def score_text(self) -> str:
@@ -294,7 +299,7 @@ class TrainingPanel(Panel):
             return
         try:
             kind: Kind = "test" if self.kind.value == "test" else "practice"
-            self.trainer.start(event.client, name, kind, "staircase")
+            self.trainer.start(event.client, name, kind, self.trainer.method)
         except TchiError as exc:
             event.client.add_notification("Training", str(exc), color="red")
 

@@ -97,7 +97,7 @@ class Feedback:
             return f"Correct: the region was at {self.true_site} ({self.difference:.0%} stiffer)."
         return (
             f"Not {self.answer}: the region was at {self.true_site} ({self.difference:.0%} "
-            "stiffer). Palpate it there, then go on."
+            "stiffer)."
         )
 
 
