@@ -537,6 +537,11 @@ def _serve_parser(sub: argparse._SubParsersAction) -> None:
         help="device URI (default: the simulated fingertip; on a scene with the back, "
         "sim?script=palpate, the scripted palpation session)",
     )
+    _server_arguments(p)
+    p.set_defaults(run=_serve)
+
+
+def _server_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument(
@@ -545,7 +550,6 @@ def _serve_parser(sub: argparse._SubParsersAction) -> None:
         help="token that unlocks the instructor role (default: random, printed)",
     )
     _mode_argument(p)
-    p.set_defaults(run=_serve)
 
 
 def _serve(args: argparse.Namespace, command: str = "serve", **options: Any) -> int:
@@ -609,9 +613,7 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="results store: an SQLAlchemy URL (default: SQLite in the user's data directory)",
     )
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
-    p.add_argument("--instructor-token", default=None, help="unlocks the dashboard")
+    _server_arguments(p)
     p.add_argument(
         "--method",
         choices=("staircase", "quest"),
@@ -627,7 +629,6 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--sessions", type=int, default=6, help="practice sessions (default 6)")
     p.add_argument("--json", action="store_true", help="print the course's results as JSON")
-    _mode_argument(p)
     p.set_defaults(run=_train)
 
 
