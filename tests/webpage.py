@@ -1,8 +1,9 @@
 """Helpers for the browser tests: pages of a real viser server in Debian's headless chromium.
 
-Software WebGL on two cores is the budget: every page draws at `FRAME_RATE_HZ` (its animation
-frames are paced by a timer), and the `conftest` closes whatever page a test leaves open, also
-when the test fails, so one failure cannot slow the next tests down.
+Software WebGL on two cores is the budget: a page that no test reads pixels of draws at
+`FRAME_RATE_HZ` (its animation frames are paced by a timer) and at `DRAFT_DPR`, and the
+``conftest`` closes whatever page a test leaves open, also when the test fails, so one failure
+cannot slow the next tests down.
 """
 
 import socket
@@ -67,12 +68,13 @@ def wait_for(predicate, timeout=20.0, what="condition"):
 def open_page(browser, url, *, sharp=False, width=1280, height=800):
     """A page of ``url`` once viser has drawn the fingertip; closed after the test.
 
-    ``sharp``: draw the 3D view at full resolution, for the tests that read its pixels; other
-    pages draw it at `DRAFT_DPR`.
+    ``sharp``: draw the 3D view at full resolution and full frame rate, for the tests that read
+    its pixels; other pages draw it at `DRAFT_DPR` and `FRAME_RATE_HZ`.
     """
     page = browser.new_page(viewport={"width": width, "height": height})
     OPEN_PAGES.append(page)
-    page.add_init_script(_PACED_FRAMES)
+    if not sharp:  # a page read for its pixels draws freely, so its fade-in ends in time
+        page.add_init_script(_PACED_FRAMES)
     page.goto(url if sharp else f"{url.rstrip('/')}/?fixedDpr={DRAFT_DPR}")
     page.wait_for_function(  # software WebGL on two cores: a busy page can take a while
         "() => window.__viserMutable && window.__viserMutable.nodeRefFromName['/tchi/fingertip']",
