@@ -19,6 +19,7 @@ from webpage import (
     input_for,
     node_position,
     open_page,
+    settled_screenshot,
     unlock,
     wait_for,
 )
@@ -61,12 +62,8 @@ def test_page_connects_and_shows_every_node(browser, app):
 
 
 def canvas_pixels(page, path):
-    page.wait_for_timeout(4000)  # the client fades the scene in
-    page.screenshot(path=str(path))
-    from PIL import Image
-
-    image = np.asarray(Image.open(path).convert("RGB"), dtype=int)
-    return image[:, :860]  # the 3D view, left of the GUI panel
+    """The settled 3D view, left of the GUI panel."""
+    return settled_screenshot(page, path)[:, :860]
 
 
 def test_screenshot_is_not_blank_and_shows_the_cables(browser, app):

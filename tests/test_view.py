@@ -8,8 +8,7 @@ paper examples' Device view); points of the scene are projected with that camera
 
 import numpy as np
 import pytest
-from PIL import Image
-from webpage import SHOTS, TOKEN, free_port, open_page, wait_for
+from webpage import SHOTS, TOKEN, free_port, open_page, settled_screenshot, wait_for
 
 from tchi_web.app.server import TchiApp
 from tchi_web.app.view import (
@@ -48,19 +47,9 @@ def near(image: np.ndarray, at, radius: float, colour, tolerance: int = 45) -> i
 
 
 def screenshot(page, name: str) -> np.ndarray:
-    """The page once its picture has settled (the client fades the scene in, and software
-    WebGL on two cores is slow): two shots 2 s apart that hardly differ."""
+    """The settled page, also written to ``out/screenshots/name``."""
     SHOTS.mkdir(parents=True, exist_ok=True)
-    path = SHOTS / name
-    before = None
-    for _ in range(30):
-        page.wait_for_timeout(2000)
-        page.screenshot(path=str(path), timeout=90000)
-        image = np.asarray(Image.open(path).convert("RGB"), dtype=int)
-        if before is not None and np.abs(image - before)[:, :CANVAS].mean() < 0.5:
-            break
-        before = image
-    return image
+    return settled_screenshot(page, SHOTS / name, columns=CANVAS)
 
 
 # The paper example's tests come first: the back's app (a module fixture) starts after them, so

@@ -1,7 +1,7 @@
 """Helpers for the browser tests: pages of a real viser server in Debian's headless chromium.
 
-Software WebGL on two cores is the budget: a page that no test reads pixels of draws at
-`FRAME_RATE_HZ` (its animation frames are paced by a timer) and at `DRAFT_DPR`, and the
+Software WebGL on two cores is the budget: every page draws at `FRAME_RATE_HZ` (its animation
+frames are paced by a timer), one that no test reads pixels of at `DRAFT_DPR`, and the
 ``conftest`` closes whatever page a test leaves open, also when the test fails, so one failure
 cannot slow the next tests down.
 """
@@ -68,19 +68,37 @@ def wait_for(predicate, timeout=20.0, what="condition"):
 def open_page(browser, url, *, sharp=False, width=1280, height=800):
     """A page of ``url`` once viser has drawn the fingertip; closed after the test.
 
-    ``sharp``: draw the 3D view at full resolution and full frame rate, for the tests that read
-    its pixels; other pages draw it at `DRAFT_DPR` and `FRAME_RATE_HZ`.
+    ``sharp``: draw the 3D view at full resolution, for the tests that read its pixels (take
+    them with `settled_screenshot`); other pages draw it at `DRAFT_DPR`.
     """
     page = browser.new_page(viewport={"width": width, "height": height})
     OPEN_PAGES.append(page)
-    if not sharp:  # a page read for its pixels draws freely, so its fade-in ends in time
-        page.add_init_script(_PACED_FRAMES)
+    page.add_init_script(_PACED_FRAMES)
     page.goto(url if sharp else f"{url.rstrip('/')}/?fixedDpr={DRAFT_DPR}")
     page.wait_for_function(  # software WebGL on two cores: a busy page can take a while
         "() => window.__viserMutable && window.__viserMutable.nodeRefFromName['/tchi/fingertip']",
         timeout=90000,
     )
     return page
+
+
+def settled_screenshot(page, path, *, columns: int = 860) -> np.ndarray:
+    """The page's screenshot, (H, W, 3) int, once its picture has settled (the client fades the
+    scene in, and software WebGL on two cores is slow): two shots 2 s apart whose 3D view (the
+    first ``columns`` px) hardly differs. Written to ``path``."""
+    from PIL import Image
+
+    before = None
+    image = None
+    for _ in range(30):
+        page.wait_for_timeout(2000)
+        page.screenshot(path=str(path), timeout=90000)
+        image = np.asarray(Image.open(path).convert("RGB"), dtype=int)
+        if before is not None and np.abs(image - before)[:, :columns].mean() < 0.5:
+            break
+        before = image
+    assert image is not None
+    return image
 
 
 def node_position(page, name):
