@@ -78,6 +78,21 @@ def test_a_student_trains_by_clicking_and_sees_feedback(browser, trainer_app):
     assert app.scene.regions == []
 
 
+def test_a_student_who_leaves_ends_the_session_with_what_was_answered(browser, trainer_app):
+    trainer = trainer_app.trainer
+    page = open_page(browser, trainer_app.url)
+    input_for(page, "Name or ID").fill("carol", timeout=60000)
+    page.get_by_role("button", name="Start").click(timeout=60000)
+    wait_for(lambda: trainer.phase == "trial", timeout=30, what="carol's first trial")
+    site_button(page, trainer.session.trial.site).click(timeout=60000)
+    wait_for(lambda: trainer.phase == "feedback", timeout=30, what="the feedback")
+    page.close()
+    wait_for(lambda: trainer.phase == "finished", timeout=30, what="the session ended")
+    (row,) = trainer.store.sessions_of("carol")
+    assert row.finished is not None and row.trials == 1 and row.accuracy == 1.0
+    assert trainer_app.scene.regions == []
+
+
 def test_the_dashboard_is_for_instructors_and_draws_the_learning_curves(browser, trainer_app):
     app = trainer_app
     store = app.trainer.store

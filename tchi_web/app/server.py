@@ -531,6 +531,8 @@ class TchiApp:
         with self.lock:
             self.panels.pop(client.client_id, None)
             self.instructors.discard(client.client_id)
+        if self.trainer is not None and self.trainer.is_student(client):
+            self.trainer.stop()  # nobody is left to answer: score what was answered
 
     def is_instructor(self, client: viser.ClientHandle | None) -> bool:
         """Whether ``client`` has unlocked the instructor role."""
