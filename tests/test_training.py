@@ -125,6 +125,8 @@ def test_a_practice_session_scores_and_a_test_gives_no_feedback(scene):
     assert scene.regions[0].centre == pytest.approx(test.sites[trial.site])
     feedback = test.answer(trial.site, 3.0)
     assert feedback.correct and not feedback.reveal and feedback.message == "Answer recorded."
+    stopped = test.finish()  # stopped after one answer: scored, but no Weber fraction
+    assert stopped.accuracy == 1.0 and stopped.weber_fraction is None and stopped.weber_ci is None
 
 
 def test_bad_input_is_named(scene):

@@ -90,6 +90,7 @@ def test_a_student_who_leaves_ends_the_session_with_what_was_answered(browser, t
     wait_for(lambda: trainer.phase == "finished", timeout=30, what="the session ended")
     (row,) = trainer.store.sessions_of("carol")
     assert row.finished is not None and row.trials == 1 and row.accuracy == 1.0
+    assert row.weber is None  # one answer says nothing of a threshold
     assert trainer_app.scene.regions == []
 
 

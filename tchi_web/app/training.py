@@ -170,6 +170,7 @@ class Trainer:
                 self._next()
             else:
                 self.phase = "feedback"
+                self._show_region()  # hidden now: the markers say where it was
                 self._truth_touched = 0.0
                 self.markers[feedback.true_site].color = TRUTH_GREEN
                 if not feedback.correct:

@@ -40,6 +40,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "KINDS",
+    "MIN_SCORED_TRIALS",
     "REGION_RADIUS_M",
     "TOUCH_RADIUS_M",
     "Feedback",
@@ -54,6 +55,8 @@ Kind = Literal["practice", "test", "demo"]
 KINDS: tuple[Kind, ...] = ("practice", "test", "demo")
 REGION_RADIUS_M = 0.02
 """Radius of the abnormal region, m (the sites are 45 mm apart along the spine, 63 mm across)."""
+MIN_SCORED_TRIALS = 10
+"""A session ended with fewer answers than this gets no Weber fraction (too few to say)."""
 TOUCH_RADIUS_M = 0.015
 """A site counts as touched while the finger is in contact within this distance of it, m."""
 
@@ -130,7 +133,8 @@ class TrialResult:
 @dataclass(frozen=True, kw_only=True)
 class SessionResult:
     """A session's score: the Weber fraction (the 70.7% point, see `tchi_web.training.adaptive`)
-    and its 95% interval (None for a demo or before two answers), accuracy (fraction correct),
+    and its 95% interval (None for a demo, or with fewer than `MIN_SCORED_TRIALS` answers),
+    accuracy (fraction correct),
     mean detection time (s) and the trials."""
 
     student: str
@@ -330,8 +334,8 @@ class TrainingSession:
         """End the session (an unanswered trial is dropped) and score it."""
         self.trial, self._tracker = None, None
         self.scene.set_regions([])
-        e = self.estimate()
         n = len(self.results)
+        e = self.estimate() if n >= MIN_SCORED_TRIALS else None
         result = SessionResult(
             student=self.student,
             kind=self.kind,
