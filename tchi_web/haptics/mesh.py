@@ -28,6 +28,11 @@ MAX_EXTENT_M = 10.0
 """User meshes larger than this (m, bounding-box diagonal) are refused: the TCHI's workspace is
 under a metre, so such a mesh is in the wrong units."""
 
+ON_FACE_M = 1e-9
+"""A point this close below a face's plane (m) is on the face: the proxy's projection accepts it as
+outside (`tchi_web.haptics.render`), so a segment starting there must still enter the face, or a
+touch-down landing 1e-11 m inside it would pass through (float32 PLY files make such landings
+common)."""
 _MAX_CELL_ENTRIES = 8_000_000
 
 
@@ -316,7 +321,7 @@ class MeshIndex:
         if len(ids) == 0:
             return None
         heights = self._last_planes @ ((a[0], b[0]), (a[1], b[1]), (a[2], b[2]), (1.0, 1.0))
-        cross = np.flatnonzero((heights[:, 0] >= -1e-12) & (heights[:, 1] < 0.0))
+        cross = np.flatnonzero((heights[:, 0] >= -ON_FACE_M) & (heights[:, 1] < 0.0))
         if len(cross) == 0:
             return None
         best: tuple[float, int] | None = None

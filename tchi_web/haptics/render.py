@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tchi_web.core import ParameterError, VecLike
-from tchi_web.haptics.mesh import MeshIndex
+from tchi_web.haptics.mesh import ON_FACE_M, MeshIndex
 
 __all__ = [
     "DEFAULT_MATERIAL",
@@ -226,7 +226,7 @@ def _project_half_spaces(x: Vec, planes: list[tuple[Vec, float]]) -> Vec:
     the others is optimal (it is optimal for a larger set); otherwise the nearest feasible
     projection onto two planes' line or the three planes' point is.
     """
-    tol = 1e-9
+    tol = ON_FACE_M
 
     def feasible(q: Vec) -> bool:
         return all(n[0] * q[0] + n[1] * q[1] + n[2] * q[2] >= o - tol for n, o in planes)
