@@ -68,6 +68,20 @@ def browser():
         b.close()
 
 
+@pytest.fixture(scope="module")
+def back_app():
+    """The app on the bundled back with the simulated fingertip at rest (one per module)."""
+    from webpage import TOKEN, free_port
+
+    from tchi_web.app.server import TchiApp
+    from tchi_web.haptics.scene import SCENES
+
+    app = TchiApp(SCENES / "back.toml", device="sim", port=free_port(), instructor_token=TOKEN)
+    app.start()
+    yield app
+    app.stop()
+
+
 @pytest.fixture(autouse=True)
 def _close_pages():
     """Close the pages a test opened with ``webpage.open_page``, also when it failed."""

@@ -43,11 +43,8 @@ NODES = [
 
 
 @pytest.fixture(scope="module")
-def app():
-    app = TchiApp(SCENES / "back.toml", device="sim", port=free_port(), instructor_token=TOKEN)
-    app.start()
-    yield app
-    app.stop()
+def app(back_app):
+    return back_app
 
 
 def test_page_connects_and_shows_every_node(browser, app):

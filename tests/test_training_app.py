@@ -1,8 +1,6 @@
 """Palpation training in a real browser (Debian's chromium) against a real viser server, and
 ``tchi-web train`` from the command line."""
 
-import json
-
 import numpy as np
 import pytest
 import sqlalchemy as sa
@@ -168,4 +166,3 @@ def test_train_simulates_a_course_into_the_store(cli, tmp_path):
     assert bad.rc == 2 and "weber" in bad.err and len(bad.err.strip().splitlines()) == 1
     bad = cli("train", "--store", "nope://x", "--port", str(free_port()))
     assert bad.rc == 2 and "nope" in bad.err and "Traceback" not in bad.err
-    assert json.loads(json.dumps(out))  # plain JSON

@@ -1,7 +1,6 @@
 """The results store on a real SQLite file and a real PostgreSQL server (started by the
 ``postgres_url`` fixture): round trips, a session killed mid-way, concurrent stations."""
 
-import json
 import signal
 import subprocess
 import sys
@@ -156,5 +155,4 @@ def test_concurrent_stations_lose_nothing(url):
     assert set(table) == {"shared", "own-0", "own-1", "own-2"}  # "shared" created once
     assert table["shared"].sessions == 6 and all(table[f"own-{k}"].sessions == 2 for k in range(3))
     assert sum(r.trials for r in table.values()) == 12 * 20
-    stations = {json.dumps(sorted({s.method for s in store.sessions_of("shared")}))}
-    assert stations == {'["staircase"]'}
+    assert {s.method for s in store.sessions_of("shared")} == {"staircase"}

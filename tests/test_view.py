@@ -91,14 +91,6 @@ def test_the_base_is_drawn_where_the_device_view_puts_it(browser):
         app.stop()
 
 
-@pytest.fixture(scope="module")
-def back_app():
-    app = TchiApp(SCENES / "back.toml", device="sim", port=free_port(), instructor_token=TOKEN)
-    app.start()
-    yield app
-    app.stop()
-
-
 def test_the_back_at_its_default_view(browser, back_app):
     app = back_app
     pose = camera_pose(app.view.default_view, app.scene, np.asarray(app.scene.start))
