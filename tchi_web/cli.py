@@ -8,11 +8,12 @@ keeps its traceback and exits 1.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, NoReturn
 
 import numpy as np
@@ -293,45 +294,88 @@ def _simulate_parser(sub: argparse._SubParsersAction) -> None:
         "simulate",
         help="run the haptic pipeline offline along a fingertip trajectory",
         description="Render contact forces and map them into the tension limits along a "
-        "trajectory CSV (header t,x,y,z in s and m), as fast as possible; write the rows a "
-        "recording holds.",
+        "trajectory CSV (header t,x,y,z in s and m), or along the scripted palpation session "
+        "of a scene with the back, as fast as possible; write the rows a recording holds.",
     )
     p.add_argument("--scene", required=True, help="scene file (.toml)")
-    p.add_argument("--trajectory", required=True, help="input CSV with header t,x,y,z")
+    p.add_argument(
+        "--trajectory",
+        default=None,
+        help="input CSV with header t,x,y,z (default: the scripted palpation session, repeated)",
+    )
+    p.add_argument(
+        "--duration",
+        type=_number,
+        default=30.0,
+        help="without --trajectory: seconds of palpation (default 30)",
+    )
+    p.add_argument(
+        "--rate", type=_number, default=1000.0, help="without --trajectory: rows per s (1000)"
+    )
     p.add_argument(
         "--out", required=True, help="output: .csv, or .tchi (a recording, as `run` writes)"
     )
     p.set_defaults(run=_simulate)
 
 
+def _simulate_samples(args: argparse.Namespace, scene) -> Iterator[tuple[str, float, Any]]:
+    """(where, t, position) of each step: the trajectory file's rows, or the palpation."""
+    from tchi_web.haptics.trajectory import palpation_trajectory, read_trajectory
+
+    if args.trajectory is not None:
+        for line, t, position in read_trajectory(args.trajectory):
+            yield f"{args.trajectory}: line {line}", t, position
+        return
+    if scene.anatomy is None:
+        raise UsageError(
+            f"tchi-web simulate: {args.scene} has no back to palpate: give --trajectory"
+        )
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError(f"tchi-web simulate: --duration must be > 0 s, got {args.duration:g}")
+    if not (math.isfinite(args.rate) and 10 <= args.rate <= 10_000):
+        raise UsageError(f"tchi-web simulate: --rate must be 10..10000 Hz, got {args.rate:g}")
+    _, points = palpation_trajectory(scene.anatomy, rate_hz=args.rate)
+    for k in range(round(args.duration * args.rate)):  # the closed path, again and again
+        yield f"t = {k / args.rate:.3f} s", k / args.rate, points[k % len(points)]
+
+
 def _simulate(args: argparse.Namespace) -> int:
-    from tchi_web.devices.recording import Recorder, Recording, TickState
+    from tchi_web.devices.recording import Recorder, TickState, read_recording, scene_meta
     from tchi_web.haptics.scene import HapticPipeline, load_scene
-    from tchi_web.haptics.trajectory import TrajectoryError, read_trajectory
+    from tchi_web.haptics.trajectory import TrajectoryError
 
     scene = load_scene(args.scene)
-    samples = read_trajectory(args.trajectory)
+    out = str(args.out)
+    tchi = out.endswith(".tchi")
+    path = out if tchi else out + ".tmp.tchi"
+    meta = scene_meta(scene, device="simulate", trajectory=str(args.trajectory or "palpate"))
+    samples = _simulate_samples(args, scene)
+    first = next(samples, None)
+    if first is None:
+        raise UsageError(f"tchi-web simulate: {args.trajectory} has no rows")
     pipeline = HapticPipeline(scene)
-    pipeline.reset(samples[0][2])
-    ticks = []
-    for k, (line, t, position) in enumerate(samples, start=1):
-        try:
-            step = pipeline.step(t, position)
-        except TchiError as exc:
-            raise TrajectoryError(f"{args.trajectory}: line {line}: {exc}") from None
-        L = inverse_kinematics(scene.geometry, step.position).tolist()
-        ticks.append(TickState(step=step, lengths=(L[0], L[1], L[2]), seq=k))
-    objects = [o.name for o in scene.objects]
-    meta = {"scene": str(args.scene), "device": "simulate", "trajectory": str(args.trajectory)}
-    if str(args.out).endswith(".tchi"):
-        recorder = Recorder(args.out, objects=objects, meta=meta)
-        for tick in ticks:
-            recorder.append(tick)
+    pipeline.reset(first[2])
+    recorder = Recorder(path, objects=[o.name for o in scene.objects], meta=meta)
+    steps = contact = 0
+    try:
+        for k, (where, t, position) in enumerate(itertools.chain([first], samples), start=1):
+            try:
+                step = pipeline.step(t, position)
+            except TchiError as exc:
+                raise TrajectoryError(f"{where}: {exc}") from None
+            L = inverse_kinematics(scene.geometry, step.position).tolist()
+            recorder.append(TickState(step=step, lengths=(L[0], L[1], L[2]), seq=k))
+            steps += 1
+            contact += step.in_contact
+    except BaseException:  # a bad row or ^C: no half-written output is left behind
         recorder.close()
-    else:
-        Recording.from_ticks(ticks, objects, meta).to_csv(args.out)
-    contact = sum(tick.step.in_contact for tick in ticks)
-    print(f"{len(ticks)} steps -> {args.out} ({contact} in contact)")
+        os.unlink(path)
+        raise
+    recorder.close()
+    if not tchi:
+        read_recording(path).to_csv(out)
+        os.unlink(path)
+    print(f"{steps} steps -> {args.out} ({contact} in contact)")
     return 0
 
 
@@ -358,6 +402,12 @@ def _run_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=_number, default=None, help="seconds (default: until ^C)")
     p.add_argument("--rate", type=_number, default=1000.0, help="loop rate, Hz (default 1000)")
     p.add_argument("--out", default=None, help="recording: .tchi (binary) or .csv")
+    p.add_argument(
+        "--playback",
+        default=None,
+        help="haptic playback: lead the finger along a recording's path (position mode); the "
+        "stretches the cables cannot render are listed",
+    )
     p.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     p.set_defaults(run=_run)
 
@@ -383,11 +433,36 @@ def _parse_target(value: str | None, scene):
     return parts
 
 
+PLAYBACK_MISS_N = 1.0
+"""Haptic playback: a tick is not rendered as asked when the rendered force misses the guiding
+force by more than this, N (taut cables alone miss it by their bias, about 0.4 N on the back)."""
+
+
+def _playback_path(file: str) -> tuple[Callable[[float], VecLike], float]:
+    """A recording's fingertip path as t (s from its start) -> position (m), and its length, s."""
+    from tchi_web.devices.recording import RecordingError, read_recording
+
+    recording = read_recording(file)
+    if len(recording) < 2:
+        raise RecordingError(f"{file}: the recording has fewer than 2 rows: no path to play")
+    d = recording.data
+    times = np.asarray(d["t"], dtype=float) - float(d["t"][0])
+    points = np.column_stack([np.asarray(d[c], dtype=float) for c in ("x", "y", "z")])
+
+    def path(t: float) -> VecLike:
+        k = min(max(int(np.searchsorted(times, t)), 1), len(times) - 1)
+        a, b = times[k - 1], times[k]
+        s = min(max((t - a) / (b - a), 0.0), 1.0) if b > a else 1.0
+        return tuple((1 - s) * points[k - 1] + s * points[k])
+
+    return path, float(times[-1])
+
+
 def _run(args: argparse.Namespace) -> int:
     import signal
     import tempfile
 
-    from tchi_web.devices.recording import Recorder, read_recording
+    from tchi_web.devices.recording import Recorder, add_note, read_recording, scene_meta
     from tchi_web.devices.registry import open_device
     from tchi_web.devices.servo import ServoLoop
     from tchi_web.haptics.scene import load_scene
@@ -396,6 +471,13 @@ def _run(args: argparse.Namespace) -> int:
     target = _parse_target(args.target, scene)
     if args.duration is not None and args.duration <= 0:
         raise UsageError("tchi-web run: --duration must be > 0 s")
+    lead, mode = None, args.mode
+    if args.playback is not None:
+        lead, duration = _playback_path(args.playback)
+        mode = "position"
+        scene.start = np.asarray(lead(0.0), dtype=float)  # a simulated finger starts there
+        if args.duration is None:
+            args.duration = duration
     device = open_device(args.device, scene, rate_hz=args.rate)
     recorder = None
     csv_out = None
@@ -408,16 +490,43 @@ def _run(args: argparse.Namespace) -> int:
         recorder = Recorder(
             path,
             objects=[o.name for o in scene.objects],
-            meta={
-                "scene": str(_scene_path(args.scene)),
-                "device": args.device,
-                "mode": args.mode,
-                "rate_hz": args.rate,
-            },
+            meta=scene_meta(
+                scene,
+                device=args.device,
+                mode=mode,
+                rate_hz=args.rate,
+                playback=str(args.playback or ""),
+            ),
         )
+    if lead is not None:
+        target = lead(0.0)
     loop = ServoLoop(
-        device, scene, mode=args.mode, rate_hz=args.rate, target=target, recorder=recorder
+        device,
+        scene,
+        mode=mode,
+        rate_hz=args.rate,
+        target=target,
+        recorder=recorder,
+        path=lead,
     )
+    unrendered: list[tuple[float, float]] = []
+    if lead is not None:  # note the stretches the feasibility filter could not render
+
+        def watch(loop: ServoLoop) -> None:
+            st = loop.state
+            if st is None:
+                return
+            s = st.step
+            miss = math.dist(s.desired, s.rendered)
+            if miss <= PLAYBACK_MISS_N:
+                return
+            t = s.t
+            if unrendered and t - unrendered[-1][1] < 2.5 * loop.period:
+                unrendered[-1] = (unrendered[-1][0], t)
+            else:
+                unrendered.append((t, t))
+
+        loop.after_tick = watch
     previous = signal.signal(signal.SIGTERM, lambda *_: loop.stop_event.set())
     try:
         stats = loop.run(args.duration)
@@ -428,10 +537,23 @@ def _run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, previous)
         if recorder is not None:
             recorder.close()
+    if recorder is not None and csv_out is None:  # the playback's stretches, for the viewer
+        for a, b in unrendered:
+            text = f"not rendered as asked for {1e3 * (b - a):.0f} ms"
+            add_note(recorder.path, a, "unrendered", text, end_t=b)
     if csv_out is not None and recorder is not None:
         read_recording(recorder.path).to_csv(csv_out)
         os.unlink(recorder.path)
     summary = stats.as_dict()
+    if lead is not None:
+        total = sum(b - a for a, b in unrendered)
+        listed = ", ".join(f"{a:.3f}-{b:.3f} s" for a, b in unrendered[:10])
+        more = f" and {len(unrendered) - 10} more" if len(unrendered) > 10 else ""
+        print(
+            f"playback of {args.playback}: {len(unrendered)} stretches not rendered as asked "
+            f"({total:.3f} s in all){': ' + listed + more if unrendered else ''}"
+        )
+        summary["unrendered"] = [[round(a, 4), round(b, 4)] for a, b in unrendered]
     print(
         f"{stats.ticks} ticks in {stats.duration_s:.3f} s: {stats.rate_hz:.1f} Hz, jitter p50 "
         f"{stats.jitter_p50_ms:.3f} ms, p99 {stats.jitter_p99_ms:.3f} ms, {stats.missed} missed,"
@@ -538,45 +660,73 @@ def _serve_parser(sub: argparse._SubParsersAction) -> None:
         "sim?script=palpate, the scripted palpation session)",
     )
     _server_arguments(p)
+    _recording_arguments(p)
     p.set_defaults(run=_serve)
 
 
-def _server_arguments(p: argparse.ArgumentParser) -> None:
+def _recording_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--recordings",
+        default=None,
+        help="folder of the session recordings (default: recordings in the data folder, "
+        "$TCHI_WEB_DATA or ~/.local/share/tchi-web)",
+    )
+    p.add_argument(
+        "--no-record",
+        action="store_true",
+        help="do not record the session from the start (the instructor can start it)",
+    )
+
+
+def _server_arguments(p: argparse.ArgumentParser, port: int = 8080, *, mode: bool = True) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    p.add_argument("--port", type=int, default=port, help=f"port (default {port})")
     p.add_argument(
         "--instructor-token",
         default=None,
         help="token that unlocks the instructor role (default: random, printed)",
     )
-    _mode_argument(p)
+    if mode:
+        _mode_argument(p)
 
 
-def _serve(args: argparse.Namespace, command: str = "serve", **options: Any) -> int:
+def _listening(command: str, args: argparse.Namespace, make: Callable[[], Any]) -> tuple:
+    """The server ``make`` builds on ``args.host``/``args.port``, and an event set by SIGTERM
+    or SIGINT; a bad port or an address in use is one line (exit 2)."""
     import signal
     import threading
-
-    from tchi_web.app.server import TchiApp
 
     if not 0 < args.port < 65536:
         raise UsageError(f"tchi-web {command}: --port must be 1-65535, got {args.port}")
     try:
-        app = TchiApp(
+        server = make()
+    except OSError as exc:
+        where = f"{args.host}:{args.port}"
+        raise UsageError(f"tchi-web {command}: cannot serve on {where} ({exc})") from None
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    return server, done
+
+
+def _serve(args: argparse.Namespace, command: str = "serve", **options: Any) -> int:
+    from tchi_web.app.server import TchiApp
+
+    app, done = _listening(
+        command,
+        args,
+        lambda: TchiApp(
             _scene_path(args.scene),
             device=args.device,
             host=args.host,
             port=args.port,
             instructor_token=args.instructor_token,
             mode=args.mode,
+            record=not args.no_record,
+            recordings=args.recordings,
             **options,
-        )
-    except OSError as exc:
-        raise UsageError(
-            f"tchi-web {command}: cannot serve on {args.host}:{args.port} ({exc})"
-        ) from None
-    done = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: done.set())
+        ),
+    )
     app.start()
     print(f"tchi-web serving {app.scene.title} at {app.url}", flush=True)
     if app.trainer is not None:
@@ -614,6 +764,7 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
         help="results store: an SQLAlchemy URL (default: SQLite in the user's data directory)",
     )
     _server_arguments(p)
+    _recording_arguments(p)
     p.add_argument(
         "--method",
         choices=("staircase", "quest"),
@@ -706,6 +857,100 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _view_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "view",
+        help="open recorded sessions in the browser: timeline, events, plots, compare, export",
+        description="Serve the session viewer: the first recording opens in every browser, the "
+        "second (if given) is overlaid for comparison; the recordings folder can be browsed.",
+    )
+    p.add_argument("files", nargs="*", help="recordings (.tchi): one to view, a second to compare")
+    _server_arguments(p, 8081, mode=False)
+    p.add_argument("--recordings", default=None, help="folder of recordings to browse")
+    p.set_defaults(run=_view)
+
+
+def _view(args: argparse.Namespace) -> int:
+    from tchi_web.app.viewer import SessionViewer
+
+    if len(args.files) > 2:
+        raise UsageError("tchi-web view: give at most two recordings (one and its comparison)")
+    viewer, done = _listening(
+        "view",
+        args,
+        lambda: SessionViewer(
+            args.files,
+            recordings=args.recordings,
+            host=args.host,
+            port=args.port,
+            instructor_token=args.instructor_token,
+        ),
+    )
+    for path in viewer.paths:
+        warning = viewer.session(path).recording.warning
+        if warning:
+            print(f"tchi-web view: {warning}", file=sys.stderr)
+    print(f"tchi-web viewing {', '.join(args.files) or viewer.folder} at {viewer.url}", flush=True)
+    print(f"instructor token: {viewer.token}", flush=True)
+    done.wait()
+    viewer.stop()
+    return 0
+
+
+def _export_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "export",
+        help="export a recording (or a range of it) as CSV, MCAP or one HTML replay",
+        description="Write a recording's rows between --from and --to (s from its start) as "
+        "CSV, as MCAP (one topic per stream, JSON schemas: Foxglove opens it), or as a "
+        "self-contained HTML file replaying the 3D scene with no server.",
+    )
+    p.add_argument("file", help="the recording (.tchi)")
+    out = p.add_mutually_exclusive_group(required=True)
+    out.add_argument("--csv", default=None, help="write CSV here")
+    out.add_argument("--mcap", default=None, help="write MCAP here")
+    out.add_argument("--html", default=None, help="write the HTML replay here")
+    p.add_argument("--from", dest="t_from", type=_number, default=None, help="start, s")
+    p.add_argument("--to", dest="t_to", type=_number, default=None, help="end, s")
+    p.add_argument("--fps", type=_number, default=15.0, help="HTML replay frames per s (15)")
+    p.set_defaults(run=_export)
+
+
+def _export(args: argparse.Namespace) -> int:
+    from tchi_web.devices.recording import read_recording
+
+    recording = read_recording(args.file)
+    if recording.warning:
+        print(f"tchi-web export: {recording.warning}", file=sys.stderr)
+    if len(recording) == 0:
+        raise UsageError(f"tchi-web export: {args.file}: the recording has no rows")
+    t0 = float(recording.data["t"][0])
+    duration = recording.duration_s
+    a = 0.0 if args.t_from is None else args.t_from
+    b = duration if args.t_to is None else args.t_to
+    if not (0.0 <= a <= duration):
+        raise UsageError(f"tchi-web export: --from must be 0..{duration:.3f} s, got {a:g}")
+    if b < a:
+        raise UsageError(f"tchi-web export: --to ({b:g} s) must not be before --from ({a:g} s)")
+    if args.csv:
+        n = recording.to_csv(args.csv, t0 + a, t0 + b)
+        print(f"{n} rows ({a:.3f}-{min(b, duration):.3f} s) -> {args.csv}")
+    elif args.mcap:
+        from tchi_web.devices.review import export_mcap, find_events
+
+        events = find_events(recording)
+        n = export_mcap(recording, args.mcap, t0 + a, t0 + b, events=events)
+        print(f"{n} messages ({a:.3f}-{min(b, duration):.3f} s) -> {args.mcap}")
+    else:
+        from tchi_web.app.viewer import Session, export_html
+
+        if not (math.isfinite(args.fps) and 1 <= args.fps <= 60):
+            raise UsageError(f"tchi-web export: --fps must be 1..60, got {args.fps:g}")
+        frames = export_html(Session.open(args.file), args.html, a, b, fps=args.fps)
+        print(f"{frames} frames ({a:.3f}-{min(b, duration):.3f} s) -> {args.html}")
+    return 0
+
+
 _COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _solve_parser,
     _inspect_parser,
@@ -714,6 +959,8 @@ _COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _emulate_parser,
     _serve_parser,
     _train_parser,
+    _view_parser,
+    _export_parser,
 ]
 
 

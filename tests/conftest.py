@@ -2,6 +2,7 @@
 (also used by ``bench/app.py``)."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -35,6 +36,15 @@ class Run:
 
     def json(self):
         return json.loads(self.out.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="session", autouse=True)
+def data_dir(tmp_path_factory):
+    """tchi-web's data folder ($TCHI_WEB_DATA) for the run: the recordings of the apps and
+    commands the tests start go there, never into the home folder."""
+    folder = tmp_path_factory.mktemp("tchi-web-data")
+    os.environ["TCHI_WEB_DATA"] = str(folder)
+    return folder
 
 
 @pytest.fixture

@@ -19,7 +19,7 @@ LAYERS = {
 THIRD_PARTY = {
     1: {"numpy"},
     2: {"numpy", "trimesh"},
-    3: {"numpy", "trimesh", "serial", "sqlalchemy", "questplus"},
+    3: {"numpy", "trimesh", "serial", "sqlalchemy", "questplus", "mcap"},
 }
 
 

@@ -8,6 +8,8 @@ from webpage import SHOTS, TOKEN, free_port, input_for, open_page, unlock, wait_
 
 from tchi_web.app.server import TchiApp
 from tchi_web.app.training import TRAINING_PANELS, TRUTH_GREEN, WRONG_RED
+from tchi_web.devices.recording import read_notes, read_recording
+from tchi_web.devices.review import find_events
 from tchi_web.haptics.scene import SCENES
 from tchi_web.training import open_store
 
@@ -70,6 +72,16 @@ def test_a_student_trains_by_clicking_and_sees_feedback(browser, trainer_app):
     assert len(rows) == 1 and rows[0].trials == 2
     trials = trainer.store.trials_of(rows[0].id)
     assert [t.correct for t in trials] == [True, False] and trials[1].answer == wrong
+    # the session's recording holds the trials and the answers, for the viewer's events
+    notes = [(n["kind"], n.get("site")) for n in read_notes(app.recording)]
+    assert notes[:4] == [
+        ("trial", first.site),
+        ("answer", first.site),
+        ("trial", second.site),
+        ("answer", wrong),
+    ]
+    events = find_events(read_recording(app.recording))
+    assert [e.kind for e in events if e.kind in ("trial", "answer")][:4] == ["trial", "answer"] * 2
     page.get_by_role("button", name="Stop the session").click(timeout=60000)
     page.get_by_text("Session finished").wait_for(timeout=60000)
     page.get_by_text("Your results").wait_for(timeout=60000)
@@ -122,15 +134,17 @@ def test_the_dashboard_is_for_instructors_and_draws_the_learning_curves(browser,
     wait_for(lambda: len(panel.curves["weber"].data[0]) == 5, what="bob's five sessions")
     weber = panel.curves["weber"].data[1]
     assert weber[-1] < weber[0]  # he learned
-    canvases = page.locator(".uplot canvas")
-    wait_for(lambda: canvases.count() >= 3, timeout=60, what="three uPlot charts")
-    page.wait_for_timeout(1500)
-    drawn = page.evaluate(
-        """() => [...document.querySelectorAll('.uplot canvas')].map(c => {
-            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-            let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; })"""
-    )
-    assert sum(1 for n in drawn if n > 200) >= 3, drawn
+
+    def drawn_charts() -> int:  # charts with a sized canvas holding over 200 inked pixels
+        inked = page.evaluate(
+            """() => [...document.querySelectorAll('.uplot canvas')].map(c => {
+                if (!c.width || !c.height) return 0;
+                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; })"""
+        )
+        return sum(1 for n in inked if n > 200)
+
+    wait_for(lambda: drawn_charts() >= 3, timeout=60, what="three drawn uPlot charts")
     page.screenshot(path=str(SHOTS / "training_dashboard.png"), full_page=True)
     with page.expect_download(timeout=60000) as download:
         page.get_by_role("button", name="Export CSV").click(timeout=60000)

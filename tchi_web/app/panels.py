@@ -27,10 +27,11 @@ import viser
 import viser.uplot
 
 from tchi_web.app.view import VIEWS, Display, View, camera_pose, tension_bar
-from tchi_web.core import STRATEGIES, Strategy
+from tchi_web.core import STRATEGIES, Strategy, TchiError
 
 if TYPE_CHECKING:
     from tchi_web.app.server import History, TchiApp
+    from tchi_web.haptics.scene import Scene
 
 __all__ = [
     "DEFAULT_PANELS",
@@ -44,8 +45,10 @@ __all__ = [
     "Panel",
     "PlotsPanel",
     "RolePanel",
+    "SessionsPanel",
     "ViewPanel",
     "WorkspacePanel",
+    "verdict_text",
 ]
 
 SOURCES = {  # what drives the fingertip, by simulated script
@@ -63,6 +66,49 @@ PARALLEL_L_M = 1e3
 TIMING_WINDOW_S = 2.0
 """The loop panel's timing figures cover the last this many seconds."""
 PLOT_COLOURS = ("#d62728", "#2ca02c", "#1f77b4")
+
+
+def verdict_text(d: Display, scene: Scene) -> str:
+    """The force read-out of a display state: both verdicts and why they differ, L/x0/z0
+    (eqs. 16-17), each tension against the limits, the capacity margin, the mapping."""
+    check = d.check
+    assert check is not None
+    limits = scene.limits
+    lines = []
+    if check.feasible:
+        lines.append(f"**Feasible**: every tension within {limits.t_min:.2f}..{limits.t_max:.2f} N")
+    else:
+        lines.append(f"**NOT feasible** with the limits: {check.reason}")
+    paper = "feasible" if check.projection_feasible else "NOT feasible"
+    note = ""
+    if check.projection_feasible and not check.feasible:
+        note = (
+            " (it asks only t > 0; the device also needs t_min "
+            f"{limits.t_min:.2f} N <= t <= t_max {limits.t_max:.2f} N)"
+        )
+    lines.append(f"Paper's projection test, eq. 20: {paper}{note}")
+    if np.isfinite(check.L) and abs(check.L) < PARALLEL_L_M:
+        lines.append(
+            f"L = {check.L:+.3f} m, x0 = {check.x0:+.3f} m, z0 = {check.z0:+.3f} m (eqs. 16-17)"
+        )
+    else:
+        lines.append("L: the force is parallel to the base plane, its line never meets y = 0")
+    for i, t in enumerate(check.tensions, start=1):
+        ok = limits.t_min <= t <= limits.t_max
+        lines.append(f"t{i} = {t:+.3f} N {'pass' if ok else 'FAIL'}")
+    if d.force_set is not None:
+        lines.append(
+            f"capacity margin {d.force_set.margin(d.desired):+.3f} N, "
+            f"inscribed ball {d.force_set.inscribed_radius:.2f} N"
+        )
+    lines.append(
+        f"rendered ({scene.strategy}): "
+        + ", ".join(f"{f:+.2f}" for f in d.rendered)
+        + " N; cables "
+        + ", ".join(f"{t:.2f}" for t in d.tensions)
+        + " N"
+    )
+    return "  \n".join(lines)
 
 
 class Frame:
@@ -95,46 +141,7 @@ class Frame:
         )
 
     def _verdict(self, d: Display) -> str:
-        check, scene = d.check, self.app.scene
-        assert check is not None
-        limits = scene.limits
-        lines = []
-        if check.feasible:
-            lines.append(
-                f"**Feasible**: every tension within {limits.t_min:.2f}..{limits.t_max:.2f} N"
-            )
-        else:
-            lines.append(f"**NOT feasible** with the limits: {check.reason}")
-        paper = "feasible" if check.projection_feasible else "NOT feasible"
-        note = ""
-        if check.projection_feasible and not check.feasible:
-            note = (
-                " (it asks only t > 0; the device also needs t_min "
-                f"{limits.t_min:.2f} N <= t <= t_max {limits.t_max:.2f} N)"
-            )
-        lines.append(f"Paper's projection test, eq. 20: {paper}{note}")
-        if np.isfinite(check.L) and abs(check.L) < PARALLEL_L_M:
-            lines.append(
-                f"L = {check.L:+.3f} m, x0 = {check.x0:+.3f} m, z0 = {check.z0:+.3f} m (eqs. 16-17)"
-            )
-        else:
-            lines.append("L: the force is parallel to the base plane, its line never meets y = 0")
-        for i, t in enumerate(check.tensions, start=1):
-            ok = limits.t_min <= t <= limits.t_max
-            lines.append(f"t{i} = {t:+.3f} N {'pass' if ok else 'FAIL'}")
-        if d.force_set is not None:
-            lines.append(
-                f"capacity margin {d.force_set.margin(d.desired):+.3f} N, "
-                f"inscribed ball {d.force_set.inscribed_radius:.2f} N"
-            )
-        lines.append(
-            f"rendered ({scene.strategy}): "
-            + ", ".join(f"{f:+.2f}" for f in d.rendered)
-            + " N; cables "
-            + ", ".join(f"{t:.2f}" for t in d.tensions)
-            + " N"
-        )
-        return "  \n".join(lines)
+        return verdict_text(d, self.app.scene)
 
     @cached_property
     def loop_text(self) -> str:
@@ -581,6 +588,65 @@ class LoopPanel(Panel):
             self.text.content = frame.loop_text
 
 
+class SessionsPanel(Panel):
+    """The recordings: this session's (an instructor starts and stops it) and the earlier
+    ones, each opened in the session viewer (`tchi_web.app.viewer`) in a new tab."""
+
+    title = "Sessions"
+    expanded = False
+
+    def add(self, gui: viser.GuiApi) -> None:
+        self.status = gui.add_markdown("")
+        self.record = gui.add_checkbox("Record this session", self.app.recording is not None)
+        self.record.on_update(self._toggle)
+        self.pick = gui.add_dropdown("Recording", self._names() or ("(none yet)",))
+        self.open = gui.add_button("Open in the viewer")
+        self.open.on_click(self._open)
+        self.link = gui.add_markdown("")
+        self.controls = [self.record]
+        self.sync()
+
+    def _names(self) -> tuple[str, ...]:
+        folder = self.app.recordings
+        if not folder.is_dir():
+            return ()
+        files = sorted(folder.glob("*.tchi"), key=lambda p: -p.stat().st_mtime)
+        return tuple(p.name for p in files)
+
+    def _toggle(self, event: viser.GuiEvent) -> None:
+        if self.refused(event):
+            return
+        try:
+            if self.record.value:
+                self.app.start_recording()
+            else:
+                self.app.stop_recording()
+        except TchiError as exc:
+            self.client.add_notification("Cannot record", str(exc), color="red")
+            self.app.sync_widgets()
+
+    def _open(self, event: viser.GuiEvent) -> None:
+        name = self.pick.value
+        try:
+            url = self.app.open_in_viewer(self.app.recordings / name)
+        except TchiError as exc:
+            self.client.add_notification("Cannot open", str(exc), color="red")
+            return
+        self.link.content = f"**[Open {name} in the viewer]({url})** (a new tab)"
+
+    def sync(self) -> None:
+        rec = self.app.recording
+        self.record.value = rec is not None
+        self.status.content = (
+            f"Recording to `{rec.name}` in {self.app.recordings}"
+            if rec is not None
+            else f"Not recording. Recordings are kept in {self.app.recordings}."
+        )
+        names = self._names() or ("(none yet)",)
+        if tuple(self.pick.options) != names:
+            self.pick.options = names
+
+
 DEFAULT_PANELS: Sequence[type[Panel]] = (
     ViewPanel,
     ForcePanel,
@@ -592,5 +658,6 @@ DEFAULT_PANELS: Sequence[type[Panel]] = (
     ExamplesPanel,
     WorkspacePanel,
     LoopPanel,
+    SessionsPanel,
 )
 """The panels of every browser, top to bottom."""

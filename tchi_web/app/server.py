@@ -12,6 +12,7 @@ whose controls are disabled, and whose edits (if forced) are undone with a notif
 
 from __future__ import annotations
 
+import os
 import secrets
 import sys
 import threading
@@ -22,7 +23,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import viser
@@ -46,15 +47,19 @@ from tchi_web.core import (
 from tchi_web.devices.process import (
     LoopProcess,
     PlaceFinger,
+    Record,
     SetGeometry,
     SetLimits,
     SetStrategy,
 )
-from tchi_web.devices.recording import Mode
+from tchi_web.devices.recording import Mode, add_note, recordings_dir, scene_meta
 from tchi_web.devices.registry import parse_device_uri
 from tchi_web.haptics.scene import Scene, load_scene
 from tchi_web.training.adaptive import Method
 from tchi_web.training.store import Store
+
+if TYPE_CHECKING:
+    from tchi_web.app.viewer import SessionViewer
 
 __all__ = ["PAPER_POSE_LENGTHS", "History", "TchiApp"]
 
@@ -98,6 +103,8 @@ class TchiApp:
         store: a training results store: the app then runs palpation training (`Trainer`;
             give ``panels=TRAINING_PANELS`` for the training page), its practice's adaptive
             ``method`` ("staircase" or "quest").
+        record: record the session from the start into ``recordings`` (default
+            `recordings_dir`); the instructor can stop and restart it.
     """
 
     def __init__(
@@ -113,8 +120,14 @@ class TchiApp:
         panels: Sequence[type[Panel]] = DEFAULT_PANELS,
         store: Store | None = None,
         method: Method = "staircase",
+        record: bool = True,
+        recordings: str | Path | None = None,
     ):
         self.scene: Scene = load_scene(scene_path)
+        self.recordings = Path(recordings) if recordings is not None else recordings_dir()
+        self.recording: Path | None = None  # the file being recorded
+        self.viewer: SessionViewer | None = None  # started by the Sessions panel
+        self._record_at_start = record
         self.token = instructor_token or secrets.token_urlsafe(9)
         self.update_hz = update_hz
         if device is None:  # live from the start: the simulated student palpates the back
@@ -123,6 +136,7 @@ class TchiApp:
         self.device = device
         self.simulated = uri.scheme == "sim"
         self.script = uri.options.get("script", "hold") if self.simulated else None
+        self.loop_mode: Mode = mode
         self.loop = LoopProcess(
             self.scene.path or scene_path,
             device,
@@ -176,7 +190,76 @@ class TchiApp:
         except Exception:  # whatever stopped the loop, do not leave the server running
             self.server.stop()
             raise
+        if self._record_at_start:
+            try:
+                self.start_recording()
+            except TchiError as exc:  # serve on, unrecorded, and say why
+                print(f"tchi-web: not recording: {exc}", file=sys.stderr)
         self._publisher.start()
+
+    # ------------------------------------------------------------- recording
+    def start_recording(self) -> Path:
+        """Record every tick from now on into a new file of ``recordings``
+        (``YYYYmmdd-HHMMSS-<scene>.tchi``, which the servo process creates within
+        `COMMAND_POLL_TICKS` ticks); returns its path.
+
+        Raises:
+            TchiError: the folder cannot be written.
+        """
+        stem = time.strftime("%Y%m%d-%H%M%S") + "-" + Path(self.scene.path or "scene").stem
+        path = self.recordings / f"{stem}.tchi"
+        k = 1
+        while path.exists():
+            k += 1
+            path = self.recordings / f"{stem}-{k}.tchi"
+        try:
+            self.recordings.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise TchiError(f"cannot record into {self.recordings}: {exc.strerror}") from None
+        if not os.access(self.recordings, os.W_OK):
+            raise TchiError(f"cannot record into {self.recordings}: not writable")
+        meta = scene_meta(
+            self.scene, device=self.device, mode=self.loop_mode, rate_hz=1.0 / self.loop.period
+        )
+        with self.lock:
+            self.loop.send(Record(str(path), meta))
+            self.recording = path
+        self.sync_widgets()
+        return path
+
+    def stop_recording(self) -> None:
+        """End the recording under way (the file is complete once the loop has taken it)."""
+        with self.lock:
+            if self.recording is not None:
+                self.loop.send(Record(None))
+                self.recording = None
+        self.sync_widgets()
+
+    def open_in_viewer(self, path: str | Path) -> str:
+        """Open a recording in the session viewer (started on first use, on the next free
+        port after the app's); returns the viewer's address."""
+        from tchi_web.app.viewer import SessionViewer
+
+        with self.lock:
+            if self.viewer is None:
+                host = self.server.get_host()
+                self.viewer = SessionViewer(
+                    [path],
+                    recordings=self.recordings,
+                    host=host,
+                    port=self.server.get_port() + 1,
+                    instructor_token=self.token,
+                )
+            else:
+                self.viewer.open(path)
+            return self.viewer.url
+
+    def note(self, kind: str, text: str, **fields: Any) -> None:
+        """Add a note to the recording under way at the loop's current time (see
+        `tchi_web.devices.recording.add_note`)."""
+        state = self.loop.state
+        if self.recording is not None and state is not None:
+            add_note(self.recording, state.step.t, kind, text, **fields)
 
     def stop(self) -> None:
         """Cables to t_min (the loop's last command), then stop serving."""
@@ -184,6 +267,8 @@ class TchiApp:
         self.loop.stop()
         self._publisher.join(2.0)
         self._workers.shutdown(wait=True, cancel_futures=True)
+        if self.viewer is not None:
+            self.viewer.stop()
         self.server.stop()
 
     # ----------------------------------------------------------------- state

@@ -25,7 +25,7 @@ import numpy as np
 import viser
 import viser.uplot
 
-from tchi_web.app.panels import ForcePanel, Panel, RolePanel, ViewPanel
+from tchi_web.app.panels import ForcePanel, Panel, RolePanel, SessionsPanel, ViewPanel
 from tchi_web.core import TchiError
 from tchi_web.devices.process import SetRegions
 from tchi_web.haptics.scene import HapticStep
@@ -137,8 +137,15 @@ class Trainer:
                 handle.visible = False
             self.set_transparent(False)
             return
-        session.next_trial()
+        trial = session.next_trial()
         self.app.loop.send(SetRegions(tuple(self.app.scene.regions)))
+        self.app.note(
+            "trial",
+            f"trial {trial.number} of {session.student}: {trial.difference:.0%} softer at "
+            f"{trial.site}",
+            site=trial.site,
+            difference=trial.difference,
+        )
         self.phase, self.trial_start = "waiting", None
         self._show_region()
 
@@ -166,6 +173,13 @@ class Trainer:
             start = self.trial_start
             elapsed = 0.0 if start is None else time.monotonic() - start
             self.feedback = feedback = session.answer(site, elapsed)
+            verdict = "right" if feedback.correct else f"wrong, it was {feedback.true_site}"
+            self.app.note(
+                "answer",
+                f"answer {site}: {verdict} ({elapsed:.1f} s)",
+                site=site,
+                correct=feedback.correct,
+            )
             if not feedback.reveal:
                 self._next()
             else:
@@ -527,5 +541,6 @@ TRAINING_PANELS: tuple[type[Panel], ...] = (
     ViewPanel,
     ForcePanel,
     DashboardPanel,
+    SessionsPanel,
 )
 """The training page: the task first, the instructor's dashboard last."""

@@ -217,12 +217,14 @@ class SceneView:
 
     def __init__(
         self,
-        server: viser.ViserServer,
+        server: viser.ViserServer | viser.ClientHandle,
         scene: Scene,
         *,
         draggable: bool,
         show_force_set: bool = True,
     ):
+        """Draw into ``server``'s shared scene, or into one browser's own (a `ClientHandle`:
+        the session viewer, where each browser plays its own recording)."""
         self.arrow_m_per_n = ARROW_M_PER_N if scene.anatomy is not None else DEMO_ARROW_M_PER_N
         self.default_view: View = "Student" if scene.anatomy is not None else "Device"
         self.server = server
@@ -234,9 +236,14 @@ class SceneView:
         # The base is up: a TCHI above a patient lying prone, the back facing the base.
         api.set_up_direction("-y")
         pose = camera_pose(self.default_view, scene, np.asarray(scene.start, dtype=float))
-        camera = server.initial_camera
+        if isinstance(server, viser.ClientHandle):
+            camera = server.camera
+            camera.up_direction = tuple(pose.up)
+        else:
+            camera = server.initial_camera
+            camera.up = tuple(pose.up)
         camera.position, camera.look_at = tuple(pose.position), tuple(pose.look_at)
-        camera.up, camera.fov = tuple(pose.up), pose.fov
+        camera.fov = pose.fov
         # Soft ambient light, and a light raking across the back from the head's side so that
         # the relief of the skin (muscles, scapulae, the spinal groove) shows.
         api.configure_environment_map(environment_intensity=0.35)

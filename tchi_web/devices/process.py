@@ -7,7 +7,9 @@ registered device schemes or object types in the parent (extensions). The child 
 every tick into shared memory: one row of `STATE_DTYPE` (the recording's `COLUMNS` plus the
 loop's own figures) behind a `Seqlock`, and the tick start times in a `PeriodRing`. The parent
 sends typed commands (`SetTarget`, `SetLimits`, ...) through a queue the child polls every
-`COMMAND_POLL_TICKS` ticks. `LoopProcess` offers the parts of `ServoLoop` the app uses:
+`COMMAND_POLL_TICKS` ticks. The child also writes the recording (`Record`), so that a session
+is recorded tick by tick whatever the parent is busy with. `LoopProcess` offers the parts of
+`ServoLoop` the app uses:
 ``state``, ``stats``, ``target``, ``period``, ``recent_periods``, ``set_target``,
 ``release_hand``, ``send``, ``start`` and ``stop``.
 """
@@ -29,7 +31,15 @@ import numpy as np
 
 from tchi_web.core import Geometry, HardwareSpec, Strategy, TensionLimits, VecLike
 from tchi_web.devices.realtime import RING_TICKS, PeriodRing, priority_granted
-from tchi_web.devices.recording import COLUMNS, LAYERS, MODES, Mode, TickState, tick_values
+from tchi_web.devices.recording import (
+    COLUMNS,
+    LAYERS,
+    MODES,
+    Mode,
+    Recorder,
+    TickState,
+    tick_values,
+)
 from tchi_web.devices.registry import DeviceError, open_device, parse_device_uri
 from tchi_web.devices.registry import extension_modules as device_extensions
 from tchi_web.devices.servo import LoopStats, ServoLoop
@@ -42,6 +52,7 @@ __all__ = [
     "LoopCommand",
     "LoopProcess",
     "PlaceFinger",
+    "Record",
     "ReleaseHand",
     "Seqlock",
     "SetGeometry",
@@ -215,6 +226,26 @@ class PlaceFinger(LoopCommand):
         loop.place_finger(self.position)
 
 
+@dataclass(frozen=True)
+class Record(LoopCommand):
+    """Record every tick from now on to ``path`` (a ``.tchi``, its header holding ``meta``),
+    ending the recording under way; ``path`` None ends it."""
+
+    path: str | None
+    meta: dict | None = None
+
+    def apply(self, loop: ServoLoop) -> None:
+        if loop.recorder is not None:
+            loop.recorder.close()
+            loop.recorder = None
+        if self.path is not None:
+            objects = [o.name for o in loop.scene.objects]
+            try:
+                loop.recorder = Recorder(self.path, objects=objects, meta=self.meta)
+            except OSError:  # the parent checked the folder; the loop runs on regardless
+                loop.recorder = None
+
+
 # ---------------------------------------------------------------------------------- child
 
 
@@ -271,6 +302,8 @@ def _child(
     loop.after_tick = publish
     replies.put(("ready", ""))
     stats = loop.run()
+    if loop.recorder is not None:
+        loop.recorder.close()
     if loop.state is not None:
         state.write(row(loop.state, False))
     replies.put(("done", stats.message))

@@ -5,11 +5,14 @@
 columns a tick is stored as; the binary rows of a recording (`ROW_DTYPE`), the servo process's
 shared memory and the CSV export (`CSV_COLUMNS`) all derive from it.
 
-A recording (``.tchi``) is a header (magic ``TCHIREC1``, a length-prefixed JSON description of
-the columns and the names behind the small integer codes) followed by fixed-size little-endian
-binary rows, one per tick. Rows are buffered and handed to the kernel with ``os.write`` at least
-every 50 ms, so a process killed with SIGKILL loses at most the last 50 ms; a reader ignores a
-trailing partial row.
+A recording (``.tchi``, documented for other readers in ``docs/recording.md``) is a header
+(magic ``TCHIREC1``, a length-prefixed JSON description of the columns and the names behind the
+small integer codes) followed by fixed-size little-endian binary rows, one per tick. Rows are
+buffered and handed to the kernel with ``os.write`` at least every 50 ms, so a process killed
+with SIGKILL loses at most the last 50 ms; a reader drops a trailing partial row and says so.
+`read_recording` maps the rows from the file (``numpy.memmap``): a session of any length opens
+without being read into memory. Notes the app adds while recording (a training trial's start and
+answer) go to a side file, ``FILE.tchi.notes``, one JSON object per line (`add_note`).
 """
 
 from __future__ import annotations
@@ -52,12 +55,18 @@ __all__ = [
     "RecordingError",
     "ReplayDevice",
     "TickState",
+    "add_note",
+    "notes_path",
+    "read_notes",
     "read_recording",
+    "recordings_dir",
+    "scene_meta",
     "tick_values",
     "ticks_to_rows",
 ]
 
-MAGIC = b"TCHIREC1"
+VERSION = 1
+MAGIC = b"TCHIREC" + str(VERSION).encode()
 Mode = Literal["force", "position", "combined"]
 MODES: tuple[Mode, ...] = ("force", "position", "combined")
 LAYERS = ("", "skin", "tissue", "bone", "surface")
@@ -170,6 +179,8 @@ def _header(objects: Sequence[str], meta: dict | None) -> dict:
         "layers": list(LAYERS),
         "modes": list(MODES),
         "row_bytes": ROW_DTYPE.itemsize,
+        "version": VERSION,
+        "started_unix_s": time.time(),
         **(meta or {}),
     }
 
@@ -194,7 +205,12 @@ class Recorder:
         self.path = Path(path)
         self.objects = ("", *objects)
         blob = json.dumps(_header(self.objects, meta)).encode()
-        self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        except OSError as exc:
+            raise RecordingError(
+                f"{self.path}: cannot write the recording ({exc.strerror})"
+            ) from None
         os.write(self.fd, MAGIC + struct.pack("<I", len(blob)) + blob)
         self.buffer = bytearray()
         self.flush_s = flush_s
@@ -222,14 +238,47 @@ class Recorder:
 
 @dataclass
 class Recording:
-    """A recording read back: ``meta`` (the header) and ``data``, an (N,) array of
-    `ROW_DTYPE` (``data["t"]`` is the time column, s)."""
+    """A recording read back: ``meta`` (the header) and ``data``, an (N,) array of `ROW_DTYPE`
+    (``data["t"]`` is the time column, s), mapped from the file when read from one.
+
+    Attributes:
+        path: the file (None when built in memory).
+        dropped_bytes: bytes of a partial last row that was not read (a run cut short).
+    """
 
     meta: dict
     data: np.ndarray
+    path: Path | None = None
+    dropped_bytes: int = 0
 
     def __len__(self) -> int:
         return len(self.data)
+
+    @property
+    def duration_s(self) -> float:
+        """Time from the first row to the last, s (0 without rows)."""
+        return float(self.data["t"][-1] - self.data["t"][0]) if len(self.data) else 0.0
+
+    @property
+    def name(self) -> str:
+        return self.path.name if self.path is not None else "recording"
+
+    @property
+    def warning(self) -> str:
+        """One line on what was not read ("" when the file was whole)."""
+        if not self.dropped_bytes:
+            return ""
+        return (
+            f"{self.name}: the recording was cut short; its partial last row "
+            f"({self.dropped_bytes} of {ROW_DTYPE.itemsize} bytes) was dropped"
+        )
+
+    def rows_between(self, t_from: float | None = None, t_to: float | None = None) -> slice:
+        """The rows with ``t_from <= t <= t_to`` (s, the recording's own clock)."""
+        t = self.data["t"]
+        lo = 0 if t_from is None else int(np.searchsorted(t, t_from, side="left"))
+        hi = len(t) if t_to is None else int(np.searchsorted(t, t_to, side="right"))
+        return slice(lo, max(lo, hi))
 
     @classmethod
     def from_ticks(
@@ -239,36 +288,134 @@ class Recording:
         names = ("", *objects)
         return cls(_header(names, meta), ticks_to_rows(ticks, names))
 
-    def to_csv(self, path: str | Path) -> None:
-        """Write `CSV_COLUMNS`, with names for the coded columns."""
+    def to_csv(
+        self, path: str | Path, t_from: float | None = None, t_to: float | None = None
+    ) -> int:
+        """Write `CSV_COLUMNS` of the rows between ``t_from`` and ``t_to`` (s), with names for
+        the coded columns; returns the number of rows written."""
         names = {c: self.meta[key] for c, key in _CODED.items()}
-        columns = [self.data[c].tolist() for c in CSV_COLUMNS]
-        for k, c in enumerate(CSV_COLUMNS):
-            if c in names:
-                columns[k] = [names[c][code] for code in columns[k]]
+        rows = self.data[self.rows_between(t_from, t_to)]
         with open(path, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(CSV_COLUMNS)
-            w.writerows(zip(*columns, strict=True))
+            for lo in range(0, len(rows), 50_000):  # a chunk at a time: the file may be long
+                chunk = rows[lo : lo + 50_000]
+                columns = [chunk[c].tolist() for c in CSV_COLUMNS]
+                for k, c in enumerate(CSV_COLUMNS):
+                    if c in names:
+                        columns[k] = [names[c][code] for code in columns[k]]
+                w.writerows(zip(*columns, strict=True))
+        return len(rows)
+
+
+def scene_meta(scene: Scene, **more) -> dict:
+    """The header entries that let a viewer draw a recording as it was run: the scene file,
+    its title, the geometry (m) and the tension limits (N), and ``more``."""
+    return {
+        "scene": str(scene.path) if scene.path is not None else "",
+        "title": scene.title,
+        "geometry": {"lx": scene.geometry.lx, "lz": scene.geometry.lz},
+        "limits": {"t_min": scene.limits.t_min, "t_max": scene.limits.t_max},
+        **more,
+    }
 
 
 def read_recording(path: str | Path) -> Recording:
-    """Read a recording, including one cut short by a crash (a partial last row is dropped).
+    """Open a recording, including one cut short by a crash (a partial last row is dropped and
+    `Recording.warning` says so). The rows are mapped from the file, not read.
 
     Raises:
-        RecordingError: not a tchi-web recording, or its header is damaged.
+        RecordingError: one line naming the problem: no such file, not a tchi-web recording,
+            another version, a header cut short or damaged, columns of another layout.
     """
-    raw = Path(path).read_bytes()
-    if raw[:8] != MAGIC or len(raw) < 12:
-        raise RecordingError(f"{path}: not a tchi-web recording")
-    (size,) = struct.unpack_from("<I", raw, 8)
+    path = Path(path)
     try:
-        meta = json.loads(raw[12 : 12 + size])
+        with open(path, "rb") as f:
+            head = f.read(12)
+            if not head:
+                raise RecordingError(f"{path}: the file is empty")
+            if head[:7] != MAGIC[:7] or (len(head) >= 8 and not head[7:8].isdigit()):
+                raise RecordingError(f"{path}: not a tchi-web recording")
+            if len(head) < 8:
+                raise RecordingError(f"{path}: the recording's header is cut short")
+            if head[:8] != MAGIC:
+                version = head[7:8].decode(errors="replace")
+                raise RecordingError(
+                    f"{path}: a recording of version {version!r}; this tchi-web reads version "
+                    f"{VERSION}"
+                )
+            if len(head) < 12:
+                raise RecordingError(f"{path}: the recording's header is cut short")
+            (size,) = struct.unpack_from("<I", head, 8)
+            blob = f.read(size)
+    except FileNotFoundError:
+        raise RecordingError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise RecordingError(f"{path}: is a folder, not a recording") from None
+    if len(blob) < size:
+        raise RecordingError(
+            f"{path}: the recording's header is cut short ({len(blob)} of {size} bytes)"
+        )
+    try:
+        meta = json.loads(blob)
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise RecordingError(f"{path}: the recording's header is damaged") from None
-    body = raw[12 + size :]
-    n = len(body) // ROW_DTYPE.itemsize
-    return Recording(meta, np.frombuffer(body, dtype=ROW_DTYPE, count=n).copy())
+    if not isinstance(meta, dict):
+        raise RecordingError(f"{path}: the recording's header is damaged")
+    columns = meta.get("columns")
+    if columns != [c.name for c in COLUMNS] or meta.get("row_bytes") != ROW_DTYPE.itemsize:
+        raise RecordingError(
+            f"{path}: the recording's columns are not this version's ({ROW_DTYPE.itemsize}-byte "
+            f"rows of {len(COLUMNS)} columns)"
+        )
+    offset = 12 + size
+    body = path.stat().st_size - offset
+    n, dropped = divmod(body, ROW_DTYPE.itemsize)
+    if n == 0:
+        data = np.zeros(0, dtype=ROW_DTYPE)
+    else:
+        data = np.memmap(path, dtype=ROW_DTYPE, mode="r", offset=offset, shape=(n,))
+    return Recording(meta, data, path, dropped)
+
+
+def recordings_dir() -> Path:
+    """Where ``tchi-web serve`` records sessions: ``recordings`` in tchi-web's data folder,
+    ``$TCHI_WEB_DATA`` (else ``$XDG_DATA_HOME/tchi-web``, else ``~/.local/share/tchi-web``),
+    where the training store keeps its database too."""
+    data = os.environ.get("TCHI_WEB_DATA") or Path(
+        os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share", "tchi-web"
+    )
+    return Path(data) / "recordings"
+
+
+def notes_path(path: str | Path) -> Path:
+    """The side file of a recording's notes: ``FILE.tchi.notes``."""
+    return Path(str(path) + ".notes")
+
+
+def add_note(path: str | Path, t: float, kind: str, text: str, **fields) -> None:
+    """Append a note to a recording's side file: at ``t`` (s, the recording's clock), a
+    ``kind`` (such as "trial" or "answer"), a line of ``text`` and any JSON ``fields``."""
+    line = json.dumps({"t": float(t), "kind": kind, "text": text, **fields})
+    with open(notes_path(path), "a") as f:
+        f.write(line + "\n")
+
+
+def read_notes(path: str | Path) -> list[dict]:
+    """A recording's notes, in time order (none without a side file; bad lines skipped)."""
+    try:
+        lines = notes_path(path).read_text().splitlines()
+    except FileNotFoundError:
+        return []
+    notes = []
+    for line in lines:
+        try:
+            note = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut short by a crash
+        if isinstance(note, dict) and isinstance(note.get("t"), int | float):
+            notes.append(note)
+    return sorted(notes, key=lambda n: n["t"])
 
 
 class ReplayDevice(HapticDevice):

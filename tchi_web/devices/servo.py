@@ -116,6 +116,9 @@ class ServoLoop:
         recorder: optional `Recorder` for every tick.
         realtime: sleep to the deadlines (False runs as fast as possible, for tests).
         periods: where the tick start times go (a `PeriodRing`, perhaps over shared memory).
+        path: a target that moves: t (s since the start) -> position (m), set every tick
+            (haptic playback of a recorded path in position mode; a simulated hand is led
+            along it too).
     """
 
     def __init__(
@@ -134,6 +137,7 @@ class ServoLoop:
         recorder: Recorder | None = None,
         realtime: bool = True,
         periods: PeriodRing | None = None,
+        path: Callable[[float], VecLike] | None = None,
     ):
         if mode not in MODES:
             raise ParameterError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -150,6 +154,7 @@ class ServoLoop:
         self.ramp_s, self.ramp_below = ramp_s, ramp_below_n
         self.stale_s = stale_s
         self.recorder = recorder
+        self.path = path
         self.realtime = realtime
         self.periods = periods or PeriodRing()
         self.stop_event = threading.Event()
@@ -311,6 +316,8 @@ class ServoLoop:
             self._go_safe(t, faults)
             return
         x = (float(p[0]), float(p[1]), float(p[2]))
+        if self.path is not None:
+            self.set_target(self.path(t))
         c = clock()
         stage_sum["kinematics"] += c - b
         pending = self._pending_regions

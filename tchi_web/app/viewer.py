@@ -1,0 +1,865 @@
+"""The session viewer: a recorded session in the browser, scrubbed, played, compared, exported.
+
+`SessionViewer` is a viser server over recordings (``.tchi``). Each browser plays its own copy:
+its own 3D scene, drawn by the live app's `SceneView` (the same ``/tchi/...`` and
+``/scene/...`` nodes), and its own timeline, so a class can each review a session at their own
+pace. Every browser can view; deleting a recording needs the instructor token.
+
+What a browser gets:
+
+- **Timeline**: play and pause, speed 0.1x to 10x, a time slider marked with the events, a step
+  of one tick either way, the previous or next event, and a range (it loops when asked; the
+  trail, the plots and the exports follow it).
+- **Events**: contact start and end, infeasible desired forces, saturated cables, faults, stale
+  samples, mode changes, training trials and answers (`tchi_web.devices.review.find_events`).
+- ``/viewer/trail``: the fingertip's path over the range where it touched, on the skin,
+  coloured by normal force from blue (0 N) through green to red (`TRAIL_MAX_N`).
+- **Plots**: the paper's Figure 7 panels (position, rendered force, tensions) over the range,
+  min/max per pixel (`envelope`), with a cursor at the timeline's time.
+- **At the cursor**: the live app's force read-out (tensions with pass or fail, L, x0, z0, the
+  reason when infeasible) and the recorded row's own flags.
+- **Compare**: a second recording, its fingertip (``/compare/fingertip``, purple), its trail and
+  its curves (dashed), aligned at the start, at the first contact or at the first trial.
+- **Export** the range as CSV, MCAP or one self-contained HTML file of the 3D replay
+  (`export_html`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import io
+import secrets
+import socket
+import sys
+import tempfile
+import threading
+import time
+import traceback
+from dataclasses import dataclass, replace
+from functools import cached_property
+from pathlib import Path
+from typing import Literal, cast
+
+import numpy as np
+import viser
+import viser.uplot
+
+from tchi_web.app.panels import PLOT_COLOURS, verdict_text
+from tchi_web.app.view import Display, SceneView, camera_pose
+from tchi_web.core import Geometry, TchiError, TensionLimits, check_force
+from tchi_web.devices.recording import (
+    LAYERS,
+    MODES,
+    Recording,
+    RecordingError,
+    read_recording,
+    recordings_dir,
+)
+from tchi_web.devices.review import (
+    Event,
+    column_envelopes,
+    export_mcap,
+    find_events,
+    normal_force,
+)
+from tchi_web.haptics.scene import SCENES, Scene, SceneError, load_scene
+
+__all__ = [
+    "SPEEDS",
+    "ClientPlayer",
+    "Session",
+    "SessionViewer",
+    "export_html",
+    "plot_curves",
+    "trail",
+]
+
+SPEEDS = (0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0)
+"""Playback speeds, times real time."""
+UPDATE_HZ = 30.0
+"""A playing browser's scene is moved this many times a second."""
+PLOT_BUCKETS = 400
+"""Buckets (about one per pixel) of a plot's min/max decimation."""
+PLOT_PLAYING_HZ = 4.0
+"""While playing, the plots' cursor moves this many times a second."""
+TRAIL_SEGMENTS = 20_000
+"""At most this many segments of trail are drawn (the range's rows, evenly thinned)."""
+TRAIL_LIFT_M = 0.0015
+"""The trail is drawn this far off the skin, m, so that the skin does not hide it."""
+TRAIL_MAX_N = 2.0
+"""The trail's colour ramp ends (red) at this normal force, N."""
+TRAIL_RAMP = ((0, 70, 230), (0, 170, 70), (230, 20, 20))
+"""The trail's colours at 0 N, half `TRAIL_MAX_N` and `TRAIL_MAX_N`: blue, green, red."""
+MARKED_EVENTS = 60
+"""The time slider marks at most this many events (the rarer kinds first)."""
+LISTED_EVENTS = 500
+MAX_HTML_S = 120.0
+"""The viewer's HTML export covers at most this much of a session, s (one update per frame)."""
+COMPARE_COLOUR = (150, 60, 220)
+Align = Literal["start", "first contact", "first trial"]
+ALIGNS: tuple[Align, ...] = ("start", "first contact", "first trial")
+SERIES = (
+    ("Fingertip position (m)", ("x", "y", "z")),
+    ("Rendered force (N)", ("fr_x", "fr_y", "fr_z")),
+    ("Cable tensions (N)", ("t1", "t2", "t3")),
+)
+
+
+@dataclass
+class Session:
+    """One opened recording: its rows (mapped from the file), times from its first row (s) and
+    the scene it was run on (geometry and limits as recorded). Its `events` are found on first
+    use, so that the first frame can be drawn before the whole file is scanned."""
+
+    recording: Recording
+    scene: Scene
+    t: np.ndarray
+    scene_note: str = ""
+
+    @classmethod
+    def open(cls, path: str | Path) -> Session:
+        """Open ``path``; raises `RecordingError` (one line) when it is not a readable
+        recording or has no rows."""
+        recording = read_recording(path)
+        if len(recording) == 0:
+            raise RecordingError(f"{path}: the recording has no rows")
+        scene, note = _recorded_scene(recording.meta)
+        t = np.asarray(recording.data["t"], dtype=float) - float(recording.data["t"][0])
+        return cls(recording, scene, t, note)
+
+    @cached_property
+    def events(self) -> list[Event]:
+        """The events (`find_events`), their times from the first row, s."""
+        t0 = float(self.recording.data["t"][0])
+        return [
+            replace(e, t=e.t - t0, end_t=None if e.end_t is None else e.end_t - t0)
+            for e in find_events(self.recording, t_max=self.scene.limits.t_max)
+        ]
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t[-1])
+
+    @property
+    def name(self) -> str:
+        return self.recording.name
+
+    def row_at(self, t: float) -> int:
+        """The last row at or before ``t`` (s from the start)."""
+        return int(np.clip(np.searchsorted(self.t, t, side="right") - 1, 0, len(self.t) - 1))
+
+    def rows(self, t_from: float, t_to: float) -> slice:
+        lo = int(np.searchsorted(self.t, t_from, side="left"))
+        return slice(lo, max(lo + 1, int(np.searchsorted(self.t, t_to, side="right"))))
+
+    def position(self, k: int) -> np.ndarray:
+        r = self.recording.data[k]
+        return np.array([r["x"], r["y"], r["z"]], dtype=float)
+
+    def display(self, k: int) -> Display:
+        """The 3D scene's state at row ``k`` (as the live app computes it)."""
+        r = self.recording.data[k]
+        p = np.array([r["x"], r["y"], r["z"]], dtype=float)
+        desired = np.array([r["fd_x"], r["fd_y"], r["fd_z"]], dtype=float)
+        rendered = np.array([r["fr_x"], r["fr_y"], r["fr_z"]], dtype=float)
+        tensions = np.array([r["t1"], r["t2"], r["t3"]], dtype=float)
+        try:
+            check = check_force(self.scene.geometry, p, desired, self.scene.limits)
+        except TchiError:  # on the base plane
+            check = None
+        return Display(p, desired, rendered, tensions, check, None)
+
+    def first(self, align: Align) -> float:
+        """When the alignment event happens, s from the start (0 when it never does)."""
+        kind = {"first contact": "contact start", "first trial": "trial"}.get(align)
+        return next((e.t for e in self.events if e.kind == kind), 0.0) if kind else 0.0
+
+    def readout(self, k: int) -> str:
+        """The read-out at row ``k``: the recorded row's flags, then the force panel's text."""
+        r = self.recording.data[k]
+        meta = self.recording.meta
+        objects = meta.get("objects", [""])
+        obj = objects[r["object"]] if r["object"] < len(objects) else "?"
+        layer = LAYERS[r["layer"]] if r["layer"] < len(LAYERS) else "?"
+        contact = (
+            f"touching {obj} ({layer}), {1e3 * float(r['depth']):.1f} mm deep"
+            if r["in_contact"]
+            else "free"
+        )
+        mode = MODES[r["mode"]] if r["mode"] < len(MODES) else "?"
+        flags = [
+            f"**t = {self.t[k]:.3f} s** (row {k + 1:,} of {len(self.t):,}); {contact}; mode {mode}",
+            (
+                "recorded: free space, no force desired; "
+                if not (r["fd_x"] or r["fd_y"] or r["fd_z"])
+                else f"recorded: {'feasible' if r['feasible'] else 'NOT feasible'} as desired; "
+            )
+            + f"faults 0x{int(r['faults']):x}; "
+            + ("no fresh sample (t_min commanded)" if r["seq"] == 0 else f"sample {r['seq']}"),
+        ]
+        d = self.display(k)
+        if not np.any(d.desired):
+            force = "No force desired (free space)."
+        elif d.check is None:
+            force = "The fingertip is on the base plane y = 0: no force can be rendered."
+        else:
+            force = verdict_text(d, self.scene)
+        return "  \n".join(flags) + "  \n" + force
+
+
+def _recorded_scene(meta: dict) -> tuple[Scene, str]:
+    """The scene a recording was run on, with its recorded geometry and limits; the bundled
+    scene of that name, or the back, when the file is not here (and a note saying so). Scene
+    files are loaded once per process (`_SCENES`); each recording gets its own copy."""
+    name = str(meta.get("scene") or "")
+    note = ""
+    scene = None
+    for candidate in (name, Path(name).name):
+        if candidate:
+            try:
+                scene = _load_once(candidate)
+                break
+            except SceneError:
+                continue
+    if scene is None:
+        scene = _load_once(str(SCENES / "back.toml"))
+        note = f"scene {name or '(none)'} is not here: drawn on the back"
+    scene = copy.copy(scene)  # its own geometry and limits; the meshes are shared
+    g, lim = meta.get("geometry") or {}, meta.get("limits") or {}
+    try:
+        if g:
+            scene.geometry = Geometry(lx=float(g["lx"]), lz=float(g["lz"]))
+        if lim:
+            scene.limits = TensionLimits(t_min=float(lim["t_min"]), t_max=float(lim["t_max"]))
+    except (KeyError, TypeError, ValueError, TchiError):
+        note = "the recorded geometry or limits are unreadable: the scene's own are drawn"
+    return scene, note
+
+
+_SCENES: dict[str, Scene] = {}
+
+
+def _load_once(name: str) -> Scene:
+    if name not in _SCENES:
+        _SCENES[name] = load_scene(name)
+    return _SCENES[name]
+
+
+def trail(session: Session, rows: slice, colour: tuple[int, int, int] | None = None):
+    """Segments (M, 2, 3) m and colours (M, 2, 3) of the path where it touched, on the skin
+    (the proxy, lifted `TRAIL_LIFT_M`), thinned to `TRAIL_SEGMENTS`; by normal force from
+    blue to red, or all ``colour``."""
+    d = session.recording.data
+    n = rows.stop - rows.start
+    stride = max(1, -(-n // TRAIL_SEGMENTS))
+    picked = np.arange(rows.start, rows.stop, stride)
+    if len(picked) < 2:
+        return np.zeros((0, 2, 3)), np.zeros((0, 2, 3), dtype=np.uint8)
+    sub = d[picked]
+    p = np.column_stack([np.asarray(sub[c], dtype=float) for c in ("x", "y", "z")])
+    proxy = np.column_stack(
+        [np.asarray(sub[c], dtype=float) for c in ("proxy_x", "proxy_y", "proxy_z")]
+    )
+    out = proxy - p  # the skin's outward normal, where the finger sinks in
+    depth = np.linalg.norm(out, axis=1, keepdims=True)
+    p = proxy + TRAIL_LIFT_M * np.where(depth > 1e-6, out / np.maximum(depth, 1e-12), 0.0)
+    touching = np.asarray(sub["in_contact"]).astype(bool)
+    keep = touching[:-1] & touching[1:]
+    segments = np.stack([p[:-1], p[1:]], axis=1)[keep]
+    if colour is not None:
+        colours = np.broadcast_to(np.array(colour, dtype=np.uint8), (len(segments), 2, 3))
+        return segments, np.ascontiguousarray(colours)
+    force = normal_force(session.recording, picked[:-1][keep])
+    s = np.clip(force / TRAIL_MAX_N, 0.0, 1.0)[:, None]
+    low, mid, high = (np.array(c, dtype=float) for c in TRAIL_RAMP)
+    rgb = np.where(s < 0.5, low + 2 * s * (mid - low), mid + (2 * s - 1) * (high - mid))
+    colours = np.repeat(rgb.astype(np.uint8)[:, None, :], 2, axis=1)
+    return segments, colours
+
+
+def plot_curves(
+    session: Session,
+    t_from: float,
+    t_to: float,
+    *,
+    compare: Session | None = None,
+    offset: float = 0.0,
+    buckets: int = PLOT_BUCKETS,
+) -> list[tuple[np.ndarray, list[np.ndarray]]]:
+    """Each Figure 7 plot's times (s) and series over ``t_from``..``t_to`` (s from the start),
+    min/max per bucket (`column_envelopes`); a comparison's three series follow, sampled at
+    ``t + offset``."""
+    rows = session.rows(t_from, t_to)
+    t0 = float(session.recording.data["t"][0])
+    names = [n for _, group in SERIES for n in group]
+    x, values = column_envelopes(session.recording, names, buckets, rows)
+    x = x - t0  # s from the start
+    picked = None
+    if compare is not None:  # the comparison's rows at the same instants (2 x buckets rows)
+        at = np.searchsorted(compare.t, x + offset, side="right") - 1
+        picked = compare.recording.data[np.clip(at, 0, len(compare.t) - 1)]
+    out = []
+    for _, group in SERIES:
+        ys = [values[n] for n in group]
+        if picked is not None:
+            ys += [np.asarray(picked[n], dtype=float) for n in group]
+        out.append((x, ys))
+    return out
+
+
+class ClientPlayer:
+    """One browser's playback: its scene, its timeline and panels (see the module docstring)."""
+
+    def __init__(
+        self,
+        viewer: SessionViewer,
+        client: viser.ClientHandle,
+        session: Session,
+        compare: Session | None = None,
+    ):
+        self.viewer, self.client, self.session = viewer, client, session
+        self.cursor = 0.0  # s from the start
+        self.playing = False
+        self.speed = 1.0
+        self.range = (0.0, session.duration_s)
+        self.looping = False
+        self.compare = compare
+        self.offset = 0.0 if compare is None else compare.first("start")  # compare t - our t, s
+        self.instructor = False
+        self._last_plot = 0.0
+        self.lock = threading.RLock()  # the GUI's callbacks and the play thread both move it
+        self._build()
+
+    # ---------------------------------------------------------------- build
+    def _build(self) -> None:
+        s, client = self.session, self.client
+        self.view = SceneView(client, s.scene, draggable=False, show_force_set=False)
+        self.view.update(s.display(0))  # the first frame goes out before the events are found
+        api = client.scene
+        self.compare_tip = api.add_icosphere(
+            "/compare/fingertip", radius=0.009, color=COMPARE_COLOUR, visible=False
+        )
+        gui = client.gui
+        gui.configure_theme(titlebar_content=None, control_width="large")
+        meta = s.recording.meta
+        notes = [n for n in (s.recording.warning, s.scene_note) if n]
+        gui.add_markdown(
+            f"**{s.name}**: {s.duration_s:.3f} s, {len(s.t):,} rows, "
+            f"{len(s.events)} events  \nscene {meta.get('title', '?')}, device "
+            f"{meta.get('device', '?')}" + "".join(f"  \n*{n}*" for n in notes)
+        )
+        with gui.add_folder("Timeline"):
+            self.clock = gui.add_markdown("")
+            step = float(np.median(np.diff(s.t))) if len(s.t) > 1 else 0.001
+            self.tick_s = step
+            self.slider = gui.add_slider(
+                "Time (s)",
+                min=0.0,
+                max=max(s.duration_s, step),
+                step=step,
+                initial_value=0.0,
+                marks=self._marks(),
+            )
+            self.slider.on_update(self._scrubbed)
+            self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
+            self.play.on_click(lambda _: self.set_playing(not self.playing))
+            self.steps = gui.add_button_group("Step", ("◀ tick", "tick ▶", "◀ event", "event ▶"))
+            self.steps.on_click(self._step)
+            labels = tuple(f"{v:g}x" for v in SPEEDS)
+            self.speed_pick = gui.add_dropdown("Speed", labels, initial_value="1x")
+            self.speed_pick.on_update(lambda _: self._set_speed())
+            self.range_slider = gui.add_multi_slider(
+                "Range (s)",
+                min=0.0,
+                max=max(s.duration_s, step),
+                step=step,
+                initial_value=(0.0, max(s.duration_s, step)),
+            )
+            self.range_slider.on_update(self._range_changed)
+            self.loop_box = gui.add_checkbox("Loop the range", False)
+            self.loop_box.on_update(lambda e: setattr(self, "looping", self.loop_box.value))
+            listed = s.events[:LISTED_EVENTS]
+            self.event_labels = ["(jump to an event)"] + [
+                f"{e.t:.3f} s {e.kind}: {e.text}" for e in listed
+            ]
+            self.event_pick = gui.add_dropdown("Events", self.event_labels)
+            self.event_pick.on_update(self._event_picked)
+            counts: dict[str, int] = {}
+            for e in s.events:
+                counts[e.kind] = counts.get(e.kind, 0) + 1
+            gui.add_markdown(
+                ", ".join(f"{k} {v}" for k, v in counts.items()) or "no events",
+            )
+        with gui.add_folder("At the cursor"):
+            self.readout = gui.add_markdown("")
+        self.plots_folder = gui.add_folder("Plots")
+        self.plots: list[viser.GuiUplotHandle] = []
+        self._add_plots()
+        with gui.add_folder("Recordings"):
+            files = self.viewer.files()
+            names = [p.name for p in files] or [s.name]
+            self.pick = gui.add_dropdown(
+                "Recording", names, initial_value=s.name if s.name in names else names[0]
+            )
+            self.open_button = gui.add_button("Open")
+            self.open_button.on_click(self._open)
+            self.compare_pick = gui.add_dropdown(
+                "Compare with",
+                ("none", *names),
+                initial_value=compare.name if (compare := self.compare) else "none",
+            )
+            self.align = gui.add_dropdown("Align", ALIGNS)
+            self.compare_pick.on_update(self._compare_changed)
+            self.align.on_update(self._compare_changed)
+            self.token = gui.add_text("Instructor token", "")
+            self.unlock = gui.add_button("Unlock deleting")
+            self.unlock.on_click(self._unlock)
+            self.delete = gui.add_button("Delete this recording", color="red", disabled=True)
+            self.delete.on_click(self._delete)
+        with gui.add_folder("Export the range", expand_by_default=False):
+            for label, kind in (("CSV", "csv"), ("MCAP", "mcap"), ("HTML replay", "html")):
+                button = gui.add_button(f"Export {label}")
+                button.on_click(lambda event, kind=kind: self._export(event, kind))
+        self._draw_trails()
+        self.seek(0.0)
+
+    def _add_plots(self) -> None:
+        """The plots, anew: a comparison adds its series."""
+        for handle in self.plots:
+            handle.remove()
+        self.plots = []
+        gui = self.client.gui
+        for title, names in SERIES:
+            series = [viser.uplot.Series(label="t (s)")]
+            for name, colour in zip(names, PLOT_COLOURS, strict=True):
+                series.append(viser.uplot.Series(label=name, stroke=colour, width=1.5))
+            if self.compare is not None:
+                for name, colour in zip(names, PLOT_COLOURS, strict=True):
+                    series.append(
+                        viser.uplot.Series(
+                            label=f"{name}'", stroke=colour, width=1, dash=(4.0, 3.0)
+                        )
+                    )
+            series.append(viser.uplot.Series(label="now", stroke="#222222", width=2))
+            zero = tuple(np.zeros(2) for _ in series)
+            with self.plots_folder:
+                plot = gui.add_uplot(
+                    zero,
+                    tuple(series),
+                    title=title,
+                    aspect=1.8,
+                    scales={"x": {"time": False}, "y": {"auto": False, "range": [0.0, 1.0]}},
+                    axes=({"label": "t (s)"}, {}),
+                    legend={"live": False},
+                )
+            self.plots.append(plot)
+        self._plot_data = self._curves()
+        self._draw_plots()
+
+    def _marks(self) -> tuple[tuple[float, str], ...]:
+        """The slider's event marks: the rarer kinds first, at most `MARKED_EVENTS`."""
+        rare = [e for e in self.session.events if e.kind not in ("contact start", "contact end")]
+        common = [e for e in self.session.events if e.kind == "contact start"]
+        picked = (rare + common)[:MARKED_EVENTS]
+        return tuple((round(e.t, 3), "") for e in sorted(picked, key=lambda e: e.t))
+
+    # ----------------------------------------------------------------- plots
+    def _curves(self) -> list[tuple[np.ndarray, list[np.ndarray]]]:
+        return plot_curves(self.session, *self.range, compare=self.compare, offset=self.offset)
+
+    def _draw_plots(self) -> None:
+        k_now = None
+        for handle, (x, ys) in zip(self.plots, self._plot_data, strict=True):
+            lo = min(float(np.min(y)) for y in ys)
+            hi = max(float(np.max(y)) for y in ys)
+            pad = 0.05 * (hi - lo) if hi > lo else 0.5
+            lo, hi = lo - pad, hi + pad
+            k_now = int(np.clip(np.searchsorted(x, self.cursor), 0, len(x) - 1))
+            now = np.full(len(x), np.nan)
+            now[k_now] = lo
+            if k_now + 1 < len(x):
+                now[k_now + 1] = hi
+            else:
+                now[k_now - 1] = hi
+            handle.scales = {"x": {"time": False}, "y": {"auto": False, "range": [lo, hi]}}
+            handle.data = (x, *ys, now)
+
+    # -------------------------------------------------------------- timeline
+    def seek(self, t: float) -> None:
+        """Show the recording at ``t`` (s from its start, clamped to the recording)."""
+        with self.lock:
+            s = self.session
+            self.cursor = float(np.clip(t, 0.0, s.duration_s))
+            k = s.row_at(self.cursor)
+            with self.client.atomic():
+                self.view.update(s.display(k))
+                if self.compare is not None:
+                    j = self.compare.row_at(self.cursor + self.offset)
+                    self.compare_tip.position = tuple(self.compare.position(j))
+            self.slider.value = round(self.cursor, 6)
+            self.clock.content = (
+                f"**{self.cursor:.3f} s** of {s.duration_s:.3f} s"
+                f" · {'playing' if self.playing else 'paused'} at {self.speed:g}x"
+            )
+            self.readout.content = s.readout(k)
+            now = time.monotonic()
+            if not self.playing or now - self._last_plot >= 1.0 / PLOT_PLAYING_HZ:
+                self._last_plot = now
+                self._draw_plots()
+
+    def set_playing(self, playing: bool) -> None:
+        with self.lock:
+            self.playing = playing
+            if playing and self.cursor >= self.range[1] - 1e-9:
+                self.cursor = self.range[0]  # play again from the range's start
+            self._show_playing()
+            self.seek(self.cursor)
+
+    def _show_playing(self) -> None:
+        self.play.label = "Pause" if self.playing else "Play"
+        self.play.icon = viser.Icon.PLAYER_PAUSE if self.playing else viser.Icon.PLAYER_PLAY
+
+    def advance(self, dt: float) -> None:
+        """Move a playing timeline on by ``dt`` real seconds, times the speed; at the range's
+        end it loops (when asked) or stops."""
+        with self.lock:
+            if not self.playing:
+                return
+            t = self.cursor + dt * self.speed
+            a, b = self.range
+            if t > b and self.looping:
+                t = a + (t - a) % max(b - a, self.tick_s)
+            elif t > b:
+                t, self.playing = b, False
+                self._show_playing()
+            self.seek(t)
+
+    def _set_speed(self) -> None:
+        self.speed = float(self.speed_pick.value.rstrip("x"))
+        self.seek(self.cursor)
+
+    def _scrubbed(self, event: viser.GuiEvent) -> None:
+        if event.client is not None:  # the student dragged it (not our own update)
+            self.seek(float(self.slider.value))
+
+    def _step(self, event: viser.GuiEvent) -> None:
+        choice = self.steps.value
+        if choice == "◀ tick":
+            self.seek(self.cursor - self.tick_s)
+        elif choice == "tick ▶":
+            self.seek(self.cursor + self.tick_s)
+        else:
+            times = [e.t for e in self.session.events]
+            if choice == "event ▶":
+                later = [t for t in times if t > self.cursor + 1e-9]
+                self.seek(later[0] if later else self.cursor)
+            else:
+                earlier = [t for t in times if t < self.cursor - 1e-9]
+                self.seek(earlier[-1] if earlier else self.cursor)
+
+    def _event_picked(self, event: viser.GuiEvent) -> None:
+        k = self.event_labels.index(self.event_pick.value) - 1
+        if k >= 0:
+            self.seek(self.session.events[k].t)
+
+    def _range_changed(self, event: viser.GuiEvent) -> None:
+        a, b = (float(v) for v in self.range_slider.value)
+        self.range = (min(a, b), max(a, b))
+        self._plot_data = self._curves()
+        self._draw_trails()
+        if not self.range[0] <= self.cursor <= self.range[1]:
+            self.cursor = self.range[0]
+        self.seek(self.cursor)
+
+    def _draw_trails(self) -> None:
+        """The trails of the range, drawn anew (their number of segments changes)."""
+        s, c = self.session, self.compare
+        a, b = self.range
+        self._show_trail("/viewer/trail", trail(s, s.rows(a, b)), 4.0)
+        empty = (np.zeros((0, 2, 3)), np.zeros((0, 2, 3), dtype=np.uint8))
+        rows = None if c is None else c.rows(a + self.offset, b + self.offset)
+        drawn = empty if c is None or rows is None else trail(c, rows, COMPARE_COLOUR)
+        self._show_trail("/compare/trail", drawn, 3.0)
+        self.compare_tip.visible = c is not None
+
+    def _show_trail(self, name: str, drawn: tuple[np.ndarray, np.ndarray], px: float) -> None:
+        segments, colours = drawn
+        visible = len(segments) > 0
+        if not visible:  # a node of one hidden segment: the name stays in the scene
+            segments, colours = np.zeros((1, 2, 3)), np.zeros((1, 2, 3), dtype=np.uint8)
+        self.client.scene.add_line_segments(
+            name, segments, colours, thickness=px, thickness_units="screen", visible=visible
+        )
+
+    # ---------------------------------------------------------------- session
+    def set_compare(self, session: Session | None, align: Align = "start") -> None:
+        """Overlay ``session`` (None: none), aligned at ``align`` in both."""
+        self.compare = session
+        self.offset = 0.0 if session is None else session.first(align) - self.session.first(align)
+        self._add_plots()
+        self._draw_trails()
+        self.seek(self.cursor)
+
+    def _compare_changed(self, event: viser.GuiEvent) -> None:
+        if event.client is None:
+            return
+        name = self.compare_pick.value
+        if name == "none":
+            self.set_compare(None)
+            return
+        try:
+            session = self.viewer.session(self.viewer.path_of(name))
+        except RecordingError as exc:
+            self._tell("Cannot compare", str(exc))
+            return
+        self.set_compare(session, cast(Align, self.align.value))
+
+    def _open(self, event: viser.GuiEvent) -> None:
+        try:
+            session = self.viewer.session(self.viewer.path_of(self.pick.value))
+        except RecordingError as exc:
+            self._tell("Cannot open", str(exc))
+            return
+        self.viewer.rebuild(self.client, session)
+
+    def _unlock(self, event: viser.GuiEvent) -> None:
+        if not secrets.compare_digest(self.token.value.strip(), self.viewer.token):
+            self._tell("Wrong token", "The instructor token is printed where the viewer started.")
+            return
+        self.instructor, self.token.value = True, ""
+        self.delete.disabled = False
+
+    def _delete(self, event: viser.GuiEvent) -> None:
+        if not self.instructor:
+            self._tell("Instructor only", "Deleting a recording needs the instructor token.")
+            return
+        path = self.session.recording.path
+        if path is None:
+            return
+        self.viewer.delete(path)
+        self._tell("Deleted", f"{path.name} was deleted.", colour="blue")
+
+    def _export(self, event: viser.GuiEvent, kind: str) -> None:
+        s = self.session
+        a, b = self.range
+        if kind == "html" and b - a > MAX_HTML_S:
+            self._tell(
+                "Range too long",
+                f"An HTML replay covers at most {MAX_HTML_S:g} s: narrow the range "
+                f"(it is {b - a:.0f} s).",
+            )
+            return
+        name = f"{Path(s.name).stem}_{a:.1f}-{b:.1f}s.{kind}"
+        t0 = float(s.recording.data["t"][0])
+        with tempfile.TemporaryDirectory(prefix="tchi-export-") as folder:
+            out = Path(folder) / name
+            if kind == "csv":
+                s.recording.to_csv(out, t0 + a, t0 + b)
+            elif kind == "mcap":
+                export_mcap(s.recording, out, t0 + a, t0 + b, events=_absolute(s.events, t0))
+            else:
+                export_html(s, out, a, b)
+            content = out.read_bytes()
+        self.client.send_file_download(name, content, save_immediately=True)
+
+    def _tell(self, title: str, body: str, colour: str = "red") -> None:
+        self.client.add_notification(title, body, color=colour, auto_close_seconds=8.0)  # type: ignore[arg-type]
+
+
+def _absolute(events: list[Event], t0: float) -> list[Event]:
+    return [replace(e, t=e.t + t0) for e in events]
+
+
+class SessionViewer:
+    """A viser server that plays recorded sessions back in the browser (module docstring).
+
+    Args:
+        paths: the recording each new browser opens first, and a second to compare it with.
+        recordings: the folder whose recordings the browsers can pick (default
+            `recordings_dir`).
+        host, port: where to serve (127.0.0.1 unless told otherwise).
+        instructor_token: the token that allows deleting recordings (random if None).
+
+    Raises:
+        RecordingError: a file given is not a readable recording.
+    """
+
+    def __init__(
+        self,
+        paths: list[str | Path] | tuple[str | Path, ...] = (),
+        *,
+        recordings: str | Path | None = None,
+        host: str = "127.0.0.1",
+        port: int = 8081,
+        instructor_token: str | None = None,
+    ):
+        self.folder = Path(recordings) if recordings is not None else recordings_dir()
+        self.token = instructor_token or secrets.token_urlsafe(9)
+        self.lock = threading.RLock()
+        self._sessions: dict[Path, tuple[tuple[int, int] | None, Session]] = {}
+        self.paths = [Path(p).resolve() for p in paths]
+        for p in self.paths:
+            self.session(p)  # a bad file is an error now, before serving
+        self.players: dict[int, ClientPlayer] = {}
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        files = self.files()
+        if files:  # where a browser's camera starts: the live app's default view of the scene
+            scene = self.session(files[0]).scene
+            view = "Student" if scene.anatomy is not None else "Device"
+            pose = camera_pose(view, scene, np.asarray(scene.start, dtype=float))
+            camera = self.server.initial_camera
+            camera.position, camera.look_at = tuple(pose.position), tuple(pose.look_at)
+            camera.up, camera.fov = tuple(pose.up), pose.fov
+        self.server.on_client_connect(self._connected)
+        self.server.on_client_disconnect(self._left)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._play_forever, name="tchi-view", daemon=True)
+        self._thread.start()
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.server.get_host()}:{self.server.get_port()}"
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.server.stop()
+
+    def files(self) -> list[Path]:
+        """The recordings a browser can pick: the ones given and the folder's, newest first."""
+        found = []
+        for p in self.folder.glob("*.tchi"):
+            try:
+                found.append((-p.stat().st_mtime, p.resolve()))
+            except OSError:  # deleted meanwhile
+                continue
+        return list(dict.fromkeys([*self.paths, *(p for _, p in sorted(found))]))
+
+    def path_of(self, name: str) -> Path:
+        for p in self.files():
+            if p.name == name:
+                return p
+        raise RecordingError(f"{name}: no such recording")
+
+    def session(self, path: str | Path) -> Session:
+        """The opened recording at ``path``, shared by the browsers; opened again when the
+        file has changed (a session still being recorded has grown)."""
+        path = Path(path).resolve()
+        try:
+            stat = path.stat()
+            stamp = (stat.st_size, stat.st_mtime_ns)
+        except OSError:
+            stamp = None
+        with self.lock:
+            cached = self._sessions.get(path)
+            if cached is None or cached[0] != stamp:
+                self._sessions[path] = (stamp, Session.open(path))
+            return self._sessions[path][1]
+
+    def open(self, path: str | Path) -> Session:
+        """Make ``path`` the recording new browsers open first."""
+        session = self.session(path)
+        self.paths = [Path(path).resolve(), *[p for p in self.paths if p != Path(path).resolve()]]
+        return session
+
+    def delete(self, path: Path) -> None:
+        """Delete a recording (and its notes); browsers showing it keep their copy."""
+        with self.lock:
+            self._sessions.pop(path, None)
+            self.paths = [p for p in self.paths if p != path]
+        path.unlink(missing_ok=True)
+        Path(str(path) + ".notes").unlink(missing_ok=True)
+
+    def rebuild(self, client: viser.ClientHandle, session: Session) -> None:
+        """Show ``session`` in ``client``'s browser (its scene and panels built anew)."""
+        with self.lock:
+            self.players.pop(client.client_id, None)
+        client.scene.reset()
+        client.gui.reset()
+        player = ClientPlayer(self, client, session)
+        with self.lock:
+            self.players[client.client_id] = player
+
+    def _connected(self, client: viser.ClientHandle) -> None:
+        files = self.files()
+        if not files:
+            client.gui.add_markdown(
+                f"**No recordings yet.** `tchi-web serve` records each session into "
+                f"{self.folder}; `tchi-web simulate --out FILE.tchi` makes one offline."
+            )
+            return
+        try:
+            session = self.session(files[0])
+        except RecordingError as exc:
+            client.add_notification("Cannot open", str(exc), color="red")
+            return
+        compare = self.session(self.paths[1]) if len(self.paths) > 1 else None
+        player = ClientPlayer(self, client, session, compare)
+        with self.lock:
+            self.players[client.client_id] = player
+
+    def _left(self, client: viser.ClientHandle) -> None:
+        with self.lock:
+            self.players.pop(client.client_id, None)
+
+    def _play_forever(self) -> None:
+        period = 1.0 / UPDATE_HZ
+        last = time.monotonic()
+        errors: set[str] = set()
+        while not self._stop.wait(period):
+            now = time.monotonic()
+            dt, last = now - last, now
+            with self.lock:
+                players = list(self.players.values())
+            for player in players:
+                try:
+                    player.advance(dt)
+                except Exception as exc:  # one browser's bad frame must not stop the others
+                    key = f"{type(exc).__name__}: {exc}"
+                    if key not in errors:
+                        errors.add(key)
+                        traceback.print_exc(file=sys.stderr)
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def export_html(
+    session: Session,
+    path: str | Path,
+    t_from: float = 0.0,
+    t_to: float | None = None,
+    *,
+    fps: float = 15.0,
+) -> int:
+    """Write one self-contained HTML file that replays the range ``t_from``..``t_to`` (s from
+    the start) of the session's 3D scene at ``fps`` frames per second, in any browser, with no
+    server (viser's scene serializer and its client, inlined). Returns the frames written."""
+    t_to = session.duration_s if t_to is None else min(t_to, session.duration_s)
+    quiet = contextlib.redirect_stdout(io.StringIO())  # viser's banner: not for an export
+    with quiet:
+        server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        view = SceneView(server, session.scene, draggable=False, show_force_set=False)
+        segments, colours = trail(session, session.rows(t_from, t_to))
+        if len(segments):
+            server.scene.add_line_segments(
+                "/viewer/trail", segments, colours, thickness=3.0, thickness_units="screen"
+            )
+        k0 = session.row_at(t_from)
+        view.update(session.display(k0))
+        serializer = server.get_scene_serializer()
+        frames = max(1, round((t_to - t_from) * fps))
+        for i in range(frames + 1):
+            view.update(session.display(session.row_at(t_from + i / fps)))
+            serializer.insert_sleep(1.0 / fps)
+        Path(path).write_text(serializer.as_html())
+    finally:
+        with contextlib.redirect_stdout(io.StringIO()):
+            server.stop()
+    return frames + 1
