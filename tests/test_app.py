@@ -155,7 +155,7 @@ def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_ov
     try:
         wait_for(lambda: live.loop.state is not None, what="the loop's first state")
         seen = []
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + 2.5  # s: a press, then the move to the next site
         while time.monotonic() < deadline:
             st = live.loop.state
             seen.append((st.step.position, st.step.in_contact, np.linalg.norm(st.step.rendered)))
@@ -166,7 +166,7 @@ def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_ov
         page = open_page(browser, live.url)
         page.get_by_text("simulated student").wait_for(timeout=90000)
         SHOTS.mkdir(parents=True, exist_ok=True)
-        page.wait_for_timeout(4000)  # the client fades the scene in
+        page.wait_for_timeout(1500)  # the client fades the scene in (a picture for the docs)
         page.screenshot(path=str(SHOTS / "app_live.png"))
         unlock(page)
         mark = live.scene.anatomy.landmarks["T9"]

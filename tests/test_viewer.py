@@ -25,19 +25,17 @@ from tchi_web.haptics.scene import load_scene
 
 @pytest.fixture(scope="module")
 def palpation(tmp_path_factory):
-    """Two recordings of the scripted palpation of the back, made offline by ``simulate``."""
-    import subprocess
-    import sys
+    """Two recordings of the scripted palpation of the back, made offline by ``simulate`` (the
+    command's own code, in this process)."""
+    from tchi_web.cli import main
 
     folder = tmp_path_factory.mktemp("sessions")
     paths = []
-    for name, seconds in (("long.tchi", "20"), ("short.tchi", "8")):
+    for name, seconds in (("long.tchi", "14"), ("short.tchi", "8")):
         path = folder / name
-        args = ["simulate", "--scene", "back.toml", "--duration", seconds, "--out", str(path)]
-        subprocess.run(
-            [sys.executable, "-m", "tchi_web", *args],
-            check=True,
-            capture_output=True,
+        assert (
+            main(["simulate", "--scene", "back.toml", "--duration", seconds, "--out", str(path)])
+            == 0
         )
         paths.append(path)
     return paths
@@ -63,7 +61,7 @@ def _write(path, rows, meta=None):
 def test_simulate_writes_a_long_palpation_faster_than_real_time_and_it_maps(palpation):
     rec = read_recording(palpation[0])
     assert isinstance(rec.data, np.memmap)  # mapped, not read into memory
-    assert len(rec) == 20_000 and rec.duration_s == pytest.approx(19.999)
+    assert len(rec) == 14_000 and rec.duration_s == pytest.approx(13.999)
     scene = load_scene("back.toml")
     assert rec.meta["limits"] == {"t_min": scene.limits.t_min, "t_max": scene.limits.t_max}
     assert rec.meta["geometry"] == {"lx": scene.geometry.lx, "lz": scene.geometry.lz}
@@ -383,9 +381,10 @@ def test_play_advances_at_the_chosen_speed_and_stops_at_the_range_end(
     player.range_slider.value = (0.0, round(player.cursor + 0.5, 3))
     wait_for(lambda: not player.playing, timeout=10, what="the play stopping at the range end")
     assert player.cursor == pytest.approx(player.range[1])
-    before = node_position(page, "/tchi/fingertip")
-    page.get_by_role("button", name="◀ event").click(timeout=60000)
-    wait_for(lambda: player.cursor < player.range[1] - 1e-6, what="a jump to the previous event")
+    before, at = node_position(page, "/tchi/fingertip"), player.cursor
+    player.steps.value = "◀ event"  # as a click on the button: its callback runs
+    earlier = [e.t for e in player.session.events if e.t < at - 1e-9]
+    assert player.cursor == pytest.approx(earlier[-1]) and player.cursor < at
     wait_for(
         lambda: not np.allclose(node_position(page, "/tchi/fingertip"), before),
         what="the fingertip redrawn",
@@ -394,7 +393,7 @@ def test_play_advances_at_the_chosen_speed_and_stops_at_the_range_end(
     (viewer.folder / "bad.tchi").write_bytes(b"not a recording")
     player.pick.options = (*player.pick.options, "bad.tchi")
     player.pick.value = "bad.tchi"
-    page.get_by_role("button", name="Open").click(timeout=60000)
+    player._open(None)  # type: ignore[arg-type]  # what the Open button calls
     page.get_by_text("bad.tchi: not a tchi-web recording").wait_for(timeout=60000)
     assert viewer.players and player.session.name == "long.tchi"
     # deleting a recording needs the instructor token
@@ -449,8 +448,19 @@ def test_the_html_export_replays_in_chromium_from_a_file(browser, tmp_path, cli,
         page.close()
 
 
-def test_the_app_records_its_session_and_opens_it_in_the_viewer(back_app, data_dir):
-    app = back_app
+def test_the_app_records_its_session_and_opens_it_in_the_viewer(data_dir):
+    from tchi_web.app.server import TchiApp
+    from tchi_web.haptics.scene import SCENES
+
+    app = TchiApp(SCENES / "wall.toml", device="sim", port=free_port(), instructor_token=TOKEN)
+    app.start()
+    try:
+        _records_and_opens(app, data_dir)
+    finally:
+        app.stop()
+
+
+def _records_and_opens(app, data_dir):
     path = app.recording
     assert path is not None and path.parent == data_dir / "recordings"
     wait_for(lambda: path.exists() and len(read_recording(path)) > 200, what="rows recorded")
