@@ -134,6 +134,7 @@ def test_dragging_the_hand_moves_the_finger_for_instructors_only(browser, app):
     drag_target(viewer, goal)
     viewer.get_by_text("Unlock the instructor role to move the fingertip.").wait_for(timeout=60000)
     assert tuple(app.loop.target) == before
+    viewer.close()  # two live pages in one software-WebGL chromium slow each other down
     instructor = open_page(browser, app.url)
     unlock(instructor)
     drag_target(instructor, goal)
@@ -142,7 +143,6 @@ def test_dragging_the_hand_moves_the_finger_for_instructors_only(browser, app):
         lambda: np.linalg.norm(np.array(app.loop.state.step.position) - goal) < 0.003,
         what="the simulated finger following the hand",
     )
-    viewer.close()
     instructor.close()
 
 

@@ -124,6 +124,7 @@ def test_the_dashboard_is_for_instructors_and_draws_the_learning_curves(browser,
     assert viewer.get_by_text("latest Weber").count() == 0
     site_button(viewer, "T6 left").click(timeout=60000)  # not this browser's session
     viewer.get_by_text("Only the browser that started the session").wait_for(timeout=60000)
+    viewer.close()  # two live pages in one software-WebGL chromium slow each other down
     page = open_page(browser, app.url)
     unlock(page)
     page.get_by_text("latest Weber").wait_for(timeout=60000)
