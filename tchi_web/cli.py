@@ -441,13 +441,14 @@ force by more than this, N (taut cables alone miss it by their bias, about 0.4 N
 def _playback_path(file: str) -> tuple[Callable[[float], VecLike], float]:
     """A recording's fingertip path as t (s from its start) -> position (m), and its length, s."""
     from tchi_web.devices.recording import RecordingError, read_recording
+    from tchi_web.devices.review import columns
 
     recording = read_recording(file)
     if len(recording) < 2:
         raise RecordingError(f"{file}: the recording has fewer than 2 rows: no path to play")
     d = recording.data
     times = np.asarray(d["t"], dtype=float) - float(d["t"][0])
-    points = np.column_stack([np.asarray(d[c], dtype=float) for c in ("x", "y", "z")])
+    points = columns(recording, ("x", "y", "z"))
 
     def path(t: float) -> VecLike:
         k = min(max(int(np.searchsorted(times, t)), 1), len(times) - 1)

@@ -129,7 +129,7 @@ class Frame:
             return "The fingertip is on the base plane y = 0: no force can be rendered."
         now = time.monotonic()
         if np.any(d.desired):
-            text = self._verdict(d)
+            text = verdict_text(d, app.scene)
             app.last_verdict = (now, text)
             return text
         held = app.last_verdict
@@ -139,9 +139,6 @@ class Frame:
             "**No force desired** (free space): taut cables cannot render zero; the finger "
             "feels the bias force A·t_min = " + ", ".join(f"{f:+.2f}" for f in d.rendered) + " N"
         )
-
-    def _verdict(self, d: Display) -> str:
-        return verdict_text(d, self.app.scene)
 
     @cached_property
     def loop_text(self) -> str:

@@ -53,12 +53,14 @@ from tchi_web.devices.recording import (
     MODES,
     Recording,
     RecordingError,
+    notes_path,
     read_recording,
     recordings_dir,
 )
 from tchi_web.devices.review import (
     Event,
     column_envelopes,
+    columns,
     export_mcap,
     find_events,
     normal_force,
@@ -256,15 +258,12 @@ def trail(session: Session, rows: slice, colour: tuple[int, int, int] | None = N
     picked = np.arange(rows.start, rows.stop, stride)
     if len(picked) < 2:
         return np.zeros((0, 2, 3)), np.zeros((0, 2, 3), dtype=np.uint8)
-    sub = d[picked]
-    p = np.column_stack([np.asarray(sub[c], dtype=float) for c in ("x", "y", "z")])
-    proxy = np.column_stack(
-        [np.asarray(sub[c], dtype=float) for c in ("proxy_x", "proxy_y", "proxy_z")]
-    )
+    p = columns(session.recording, ("x", "y", "z"), picked)
+    proxy = columns(session.recording, ("proxy_x", "proxy_y", "proxy_z"), picked)
     out = proxy - p  # the skin's outward normal, where the finger sinks in
     depth = np.linalg.norm(out, axis=1, keepdims=True)
     p = proxy + TRAIL_LIFT_M * np.where(depth > 1e-6, out / np.maximum(depth, 1e-12), 0.0)
-    touching = np.asarray(sub["in_contact"]).astype(bool)
+    touching = np.asarray(d[picked]["in_contact"]).astype(bool)
     keep = touching[:-1] & touching[1:]
     segments = np.stack([p[:-1], p[1:]], axis=1)[keep]
     if colour is not None:
@@ -325,7 +324,7 @@ class ClientPlayer:
         self.range = (0.0, session.duration_s)
         self.looping = False
         self.compare = compare
-        self.offset = 0.0 if compare is None else compare.first("start")  # compare t - our t, s
+        self.offset = 0.0  # compare time - our time, s (aligned at the start)
         self.instructor = False
         self._last_plot = 0.0
         self.lock = threading.RLock()  # the GUI's callbacks and the play thread both move it
@@ -769,7 +768,7 @@ class SessionViewer:
             self._sessions.pop(path, None)
             self.paths = [p for p in self.paths if p != path]
         path.unlink(missing_ok=True)
-        Path(str(path) + ".notes").unlink(missing_ok=True)
+        notes_path(path).unlink(missing_ok=True)
 
     def rebuild(self, client: viser.ClientHandle, session: Session) -> None:
         """Show ``session`` in ``client``'s browser (its scene and panels built anew)."""
