@@ -1,16 +1,16 @@
-"""Benchmark of haptic rendering on the bundled back: the whole pipeline per servo step.
+"""Benchmark of haptic rendering on the bundled back, against compiled closest-point libraries.
 
-Runs `HapticPipeline.step` (contact, tissue force, friction, map_force, tensions) along a scripted
-palpation session (12 candidate sites pressed and rubbed, then a sweep down the midline) and
-prints the median, p99 and max per step in contact (and over every tick). The baselines run on
-points of the same session where the finger is in contact: a cold `MeshIndex` segment query (the
-cast a touch-down makes, with no proxy state to reuse) and `trimesh.proximity.closest_point`, one
-point per call and all points in one batched call, each printed as a ratio to the in-contact
-step. Then it replays the
-session without friction and compares the proxy's distance to the fingertip with the exact
-closest-point distance (the proxy's distance error). Last, the tissue along the midline:
-the force 4 mm under the skin over each spinous process against the gap below it, and the
-largest step change of the force sweeping down the midline 4 mm deep in 0.25 mm steps.
+Runs the haptic pipeline along a scripted palpation session (12 candidate sites pressed and
+rubbed, then a sweep down the midline) the way the servo loop does (`realtime_section`: old
+objects frozen, young garbage collected between ticks) and prints the median, p99 and max of
+the contact step (`HapticPipeline.contact`: the proxy and the tissue force) and of the whole
+pipeline step (contact, then `map_force` and the tick's record), in contact and over every
+tick. Baselines, on the same contact points of the same session in the same process, one point
+per call: the closest-point queries of open3d (`RaycastingScene.compute_closest_points`),
+python-fcl (`distance` to a BVH), libigl (a prebuilt `AABB`) and trimesh, each printed as a
+ratio to the steps (install them with ``pip install -e .[bench]``; a missing one is skipped).
+Then the proxy's distance error against exact closest points, fast slides over a sphere, and the
+tissue along the midline.
 
 Run: python bench/haptics.py [--baseline-points N]
 """
@@ -18,28 +18,132 @@ Run: python bench/haptics.py [--baseline-points N]
 from __future__ import annotations
 
 import argparse
+import gc
+import importlib.util
 import itertools
+import math
 import time
 
 import numpy as np
 import trimesh
 from timing import per_call_us
 
-from tchi_web.haptics.render import Friction
+from tchi_web.devices.realtime import realtime_section
+from tchi_web.haptics.mesh import MeshIndex
+from tchi_web.haptics.render import Friction, ProxyMesh
 from tchi_web.haptics.scene import SCENES, HapticPipeline, load_scene
 from tchi_web.haptics.trajectory import palpation_trajectory
 
 
 def run(pipeline: HapticPipeline, t: np.ndarray, positions: np.ndarray):
+    """The session through the pipeline: (contact flags, feasible flags, proxy depths m,
+    contact step µs, pipeline step µs), as the servo loop runs it."""
     pipeline.reset(positions[0])
-    steps, times = [], np.empty(len(t))
+    n = len(t)
+    touching, feasible = np.zeros(n, bool), np.zeros(n, bool)
+    depth, contact_us, step_us = np.zeros(n), np.empty(n), np.empty(n)
     clock = time.perf_counter_ns
     rows = positions.tolist()
-    for i, (ti, p) in enumerate(zip(t.tolist(), rows, strict=True)):
-        t0 = clock()
-        steps.append(pipeline.step(ti, p))
-        times[i] = clock() - t0
-    return steps, times / 1e3
+    with realtime_section():
+        for i, (ti, p) in enumerate(zip(t.tolist(), rows, strict=True)):
+            if gc.get_count()[0] > 200:  # the loop's slack collection, between ticks
+                gc.collect(0)
+            t0 = clock()
+            x = (p[0], p[1], p[2])
+            desired, deepest, name = pipeline.contact(ti, x)
+            t1 = clock()
+            step = pipeline.map(ti, x, desired, deepest, name)
+            t2 = clock()
+            contact_us[i], step_us[i] = t1 - t0, t2 - t0
+            touching[i], feasible[i], depth[i] = step.in_contact, step.feasible, step.depth
+    return touching, feasible, depth, contact_us / 1e3, step_us / 1e3
+
+
+def figures(us: np.ndarray) -> str:
+    return (
+        f"median {np.median(us):.1f} µs, p99 {np.percentile(us, 99):.1f} µs, max {us.max():.0f} µs"
+    )
+
+
+def baselines(skin: trimesh.Trimesh, points: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-point closest-point queries on the skin, µs per call, by library."""
+    vertices = np.ascontiguousarray(skin.vertices, dtype=np.float64)
+    faces = np.ascontiguousarray(skin.faces, dtype=np.int64)
+    rows = [(p,) for p in points]
+    out = {}
+    if importlib.util.find_spec("open3d"):
+        import open3d as o3d
+
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(
+            o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
+        )
+        tensors = [(o3d.core.Tensor(p[None].astype(np.float32)),) for p in points]
+        out["open3d RaycastingScene.compute_closest_points"] = per_call_us(
+            lambda q: scene.compute_closest_points(q)["points"], tensors
+        )
+    if importlib.util.find_spec("fcl"):
+        import fcl
+
+        bvh = fcl.BVHModel()
+        bvh.beginModel(len(vertices), len(faces))
+        bvh.addSubModel(vertices, faces.astype(np.int32))
+        bvh.endModel()
+        body = fcl.CollisionObject(bvh)
+        point = fcl.CollisionObject(fcl.Sphere(1e-12))
+        request = fcl.DistanceRequest(enable_nearest_points=True)
+
+        def fcl_query(p):
+            point.setTranslation(p)
+            result = fcl.DistanceResult()
+            fcl.distance(body, point, request, result)
+            return result.nearest_points[0]
+
+        out["python-fcl distance (BVH)"] = per_call_us(fcl_query, rows)
+    if importlib.util.find_spec("igl"):
+        import igl
+
+        tree = igl.AABB()
+        tree.init(vertices, faces)
+        out["libigl AABB.squared_distance"] = per_call_us(
+            lambda p: tree.squared_distance(vertices, faces, p[None]), rows
+        )
+    skin_query = trimesh.Trimesh(vertices, faces, process=False)
+    trimesh.proximity.closest_point(skin_query, points[:2])  # build its tree first
+    out["trimesh.proximity.closest_point"] = per_call_us(
+        lambda p: trimesh.proximity.closest_point(skin_query, p[None]), rows[:200]
+    )
+    return out
+
+
+def fast_slides(speeds=(0.1, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0)) -> None:
+    """10 mm deep round a 50 mm icosphere (5,120 faces of about 3 mm) at each speed (m/s):
+    the force's largest error against k x the exact depth, and the proxy's lag."""
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
+    index = MeshIndex(sphere.vertices, sphere.faces)
+    k, deep = 500.0, 0.010
+    worst_ok = None
+    parts = []
+    for speed in speeds:
+        renderer = ProxyMesh("ball", index, stiffness=k, damping=0.0, shading=False)
+        arc = np.arange(0.0, 2 * math.pi, speed * 1e-3 / (0.05 - deep))
+        ring = np.column_stack([np.cos(arc), np.sin(arc), 0.2 * np.sin(3 * arc)])
+        ring = (0.05 - deep) * ring / np.linalg.norm(ring, axis=1, keepdims=True)
+        renderer.reset(tuple(ring[0] * 1.5))
+        for s in np.linspace(1.5, 1.0, 50):
+            renderer.step(tuple(ring[0] * s))
+        contacts = [renderer.step(tuple(p)) for p in ring.tolist()]
+        _, exact, _ = trimesh.proximity.closest_point(sphere, ring)
+        force = np.array([math.dist(c.force, (0, 0, 0)) for c in contacts])
+        error = np.abs(force - k * exact) / (k * exact)
+        lag = np.array([c.depth for c in contacts]) - exact
+        parts.append(f"{speed:g} m/s {100 * error.max():.2f}% ({1e3 * lag.max():.3f} mm)")
+        if error.max() <= 0.05:
+            worst_ok = speed
+    print(
+        "fast slides 10 mm deep round a 50 mm sphere, largest force error vs k x exact depth "
+        "(largest proxy lag): " + ", ".join(parts) + f"; within 5% up to {worst_ok:g} m/s"
+    )
 
 
 def main() -> None:
@@ -47,8 +151,8 @@ def main() -> None:
     parser.add_argument(
         "--baseline-points",
         type=int,
-        default=200,
-        help="points timed with trimesh's closest_point (default 200)",
+        default=2000,
+        help="contact points each library is timed on (default 2000)",
     )
     args = parser.parse_args()
 
@@ -57,67 +161,43 @@ def main() -> None:
     t, positions = palpation_trajectory(scene.anatomy)
     pipeline = HapticPipeline(scene)
     run(pipeline, t[:2000], positions[:2000])  # warm-up
-    steps, times = run(pipeline, t, positions)
-    contact = np.array([s.in_contact for s in steps])
-    feasible = np.array([s.feasible for s in steps])
+    contact, feasible, _, contact_us, step_us = run(pipeline, t, positions)
     print(
         f"haptic pipeline on the bundled back ({len(skin.faces)} skin triangles, "
         f"{scene.triangles} in the scene), {len(t)} steps of a palpation session "
         f"({100 * contact.mean():.0f}% in contact, {100 * feasible[contact].mean():.0f}% of "
         "contact forces renderable as asked)"
     )
-    in_contact = times[contact]
-    med = float(np.median(in_contact))
     print(
-        f"pipeline step in contact ({contact.sum()} steps): median {med:.1f} µs, p99 "
-        f"{np.percentile(in_contact, 99):.1f} µs, max {in_contact.max():.0f} µs "
-        "(targets: median <= 50 µs, p99 <= 200 µs)"
+        f"contact step (proxy and tissue force), in contact ({contact.sum()} ticks): "
+        f"{figures(contact_us[contact])}"
     )
-    print(
-        f"  every tick ({len(times)}, free space included): median {np.median(times):.1f} µs, "
-        f"p99 {np.percentile(times, 99):.1f} µs, max {times.max():.0f} µs"
-    )
+    print(f"  every tick ({len(t)}): {figures(contact_us)}")
+    print(f"pipeline step (contact, map_force, record), in contact: {figures(step_us[contact])}")
+    print(f"  every tick: {figures(step_us)} (targets: p99 < 100 µs, no tick > 300 µs)")
 
-    # Baselines, on points of the same session where the finger touches the skin.
     touching = np.flatnonzero(contact)
     pick = touching[np.linspace(0, len(touching) - 1, args.baseline_points).astype(int)]
-    index = scene.objects[0].renderer.index
-    casts = []  # a touch-down: the segment from 20 mm out along the skin normal to the point
-    for i in pick:
-        proxy = np.asarray(steps[i].proxy)
-        normal = np.asarray(
-            index.vertex_normals[np.argmin(np.linalg.norm(index.vertices - proxy, axis=1))]
+    step_med = float(np.median(step_us[contact]))
+    contact_med = float(np.median(contact_us[contact]))
+    print(
+        f"closest-point queries on {len(pick)} of the session's contact points, one per call "
+        "(ratio = the library's median / the step's median; >= 1 means the step is as fast):"
+    )
+    for name, us in baselines(skin, positions[pick]).items():
+        med = float(np.median(us))
+        print(
+            f"  {name}: {figures(us)} -> contact step {med / contact_med:.2f}x, pipeline step "
+            f"{med / step_med:.2f}x"
         )
-        casts.append((tuple((proxy + 0.02 * normal).tolist()), tuple(positions[i].tolist())))
-    cold = per_call_us(lambda a, b: index.first_hit(a, b), casts)
-    trimesh.proximity.closest_point(skin, positions[pick[:2]])  # build its tree first
-    single = per_call_us(
-        lambda q: trimesh.proximity.closest_point(skin, q), [(positions[i : i + 1],) for i in pick]
-    )
-    t0 = time.perf_counter_ns()
-    trimesh.proximity.closest_point(skin, positions[pick])
-    batched = (time.perf_counter_ns() - t0) / 1e3 / len(pick)
-    print(f"baselines on {len(pick)} contact points (the in-contact step median / baseline):")
-    print(
-        f"  a cold MeshIndex segment query (a touch-down cast, no proxy state): median "
-        f"{np.median(cold):.1f} µs -> the step costs {med / np.median(cold):.2f}x of it"
-    )
-    print(
-        f"  trimesh.proximity.closest_point, one point per call: median {np.median(single):.0f} "
-        f"µs -> the step is {np.median(single) / med:.0f}x faster (target >= 100x)"
-    )
-    print(
-        f"  trimesh.proximity.closest_point, all {len(pick)} points in one call: {batched:.0f} "
-        f"µs per point -> the step is {batched / med:.0f}x faster"
-    )
 
     frictionless = load_scene(SCENES / "back.toml")
     for obj in frictionless.objects:
         obj.renderer.friction = Friction()
-    exact_steps, _ = run(HapticPipeline(frictionless), t, positions)
-    touching = np.flatnonzero([s.in_contact for s in exact_steps])
+    exact_contact, _, exact_depth, _, _ = run(HapticPipeline(frictionless), t, positions)
+    touching = np.flatnonzero(exact_contact)
     sample = touching[np.linspace(0, len(touching) - 1, 2000).astype(int)]
-    proxy_distance = np.array([exact_steps[i].depth for i in sample])
+    proxy_distance = exact_depth[sample]
     _, exact, _ = trimesh.proximity.closest_point(skin, positions[sample])
     error = np.abs(proxy_distance - exact) * 1e3
     print(
@@ -125,6 +205,7 @@ def main() -> None:
         f"friction): median {np.median(error):.4f} mm, p99 {np.percentile(error, 99):.4f} mm, "
         f"max {error.max():.4f} mm (target < 0.1 mm)"
     )
+    fast_slides()
     midline(load_scene(SCENES / "back.toml"))
 
 

@@ -8,6 +8,7 @@ keeps its traceback and exits 1.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import math
@@ -228,6 +229,9 @@ def _inspect(args: argparse.Namespace) -> int:
         }
         if obj.name in feasibility:
             entry["contact_feasible_share"] = float(feasibility[obj.name].mean())
+        report = getattr(obj, "report", None)
+        if report is not None:
+            entry["mesh"] = {**dataclasses.asdict(report), "summary": report.describe()}
         objects.append(entry)
     landmarks = {}
     sites = {}
@@ -280,6 +284,8 @@ def _inspect(args: argparse.Namespace) -> int:
         print(
             f"object     {entry['name']} ({entry['type']}, {drawn} triangles drawn{surface}){note}"
         )
+        if "mesh" in entry:
+            print(f"           mesh: {entry['mesh']['summary']}")
     print(f"triangles  {scene.triangles} drawn")
     if landmarks:
         print("landmarks  " + " ".join(landmarks) + f"; {len(sites)} candidate sites")

@@ -175,13 +175,20 @@ def test_friction_sticks_then_slips():
 
 
 def test_force_shading_smooths_a_coarse_sphere():
+    """The 80-face icosphere's faces turn 18-22 degrees from one to the next: less than the
+    default 30 degree crease, so shading smooths it; a 15 degree crease keeps every facet (it
+    feels like a cut gem, as unshaded)."""
     sphere = trimesh.creation.icosphere(subdivisions=1, radius=0.05)
     sphere.apply_translation((-0.3, 0.45, -0.3))
     centre = np.array([-0.3, 0.45, -0.3])
     results = {}
-    for shading in (False, True):
+    for shading, crease in ((False, 30.0), (True, 30.0), ("creased", 15.0)):
         renderer = ProxyMesh(
-            "ball", MeshIndex(sphere.vertices, sphere.faces), stiffness=800.0, shading=shading
+            "ball",
+            MeshIndex(sphere.vertices, sphere.faces),
+            stiffness=800.0,
+            shading=bool(shading),
+            crease_angle_deg=crease,
         )
         angles = np.linspace(0, 2 * np.pi, 2000)
         ring = [centre + 0.042 * np.array([np.cos(a), np.sin(a), 0.0]) for a in angles]
@@ -199,6 +206,7 @@ def test_force_shading_smooths_a_coarse_sphere():
         results[shading] = (turn.max(), float(np.mean(errors)))
     assert results[True][0] < 0.25 * results[False][0]  # no sudden turns at the edges
     assert results[True][1] < 0.5 * results[False][1]  # closer to the smooth sphere's normal
+    assert results["creased"] == pytest.approx(results[False], rel=1e-9)  # creases everywhere
 
 
 def test_wall_follows_the_paper_ramp():

@@ -100,6 +100,56 @@ def test_user_mesh_in_millimetres_renders(tmp_path):
     assert step.desired[1] < 0 and step.proxy[1] == pytest.approx(0.39, abs=1e-6)
 
 
+def test_user_meshes_are_cleaned_and_inspect_says_what_was_done(cli, tmp_path):
+    """An STL box with a face repeated and a sliver added: its corners are merged (an STL file
+    stores each triangle's own), the repeat and the sliver removed; an open sheet is flagged,
+    and touched from the side its normal faces only."""
+    import json
+
+    box = trimesh.creation.box(extents=(0.1, 0.02, 0.1))
+    sliver = [[0, 1, 1]]  # two corners the same: no area
+    messy = trimesh.Trimesh(box.vertices, np.vstack([box.faces, box.faces[:1], sliver]))
+    messy.export(tmp_path / "box.stl")
+    sheet = trimesh.Trimesh(
+        [[-0.05, 0, -0.05], [0.05, 0, -0.05], [0.05, 0, 0.05], [-0.05, 0, 0.05]],
+        [[0, 2, 1], [0, 3, 2]],
+    )  # normals +y
+    sheet.export(tmp_path / "sheet.ply")
+    scene = write(
+        tmp_path,
+        """
+[[objects]]
+type = "mesh"
+name = "box"
+path = "box.stl"
+offset = [-0.3, 0.45, -0.3]
+[[objects]]
+type = "mesh"
+name = "sheet"
+path = "sheet.ply"
+offset = [-0.3, 0.3, -0.3]
+[fingertip]
+start = [-0.3, 0.2, -0.3]
+""",
+    )
+    run = cli("inspect", "--scene", str(scene), "--json")
+    assert run.rc == 0, run.err
+    meshes = {o["name"]: o["mesh"] for o in json.loads(run.out)["objects"]}
+    assert meshes["box"]["merged_vertices"] == 3 * 14 - 8  # 14 faces stored, 8 corners
+    assert meshes["box"]["duplicate_faces"] == 1 and meshes["box"]["degenerate_faces"] == 1
+    assert meshes["box"]["watertight"] and meshes["box"]["summary"].startswith("closed")
+    assert not meshes["sheet"]["watertight"] and meshes["sheet"]["open_edges"] == 4
+    text = cli("inspect", "--scene", str(scene))
+    assert "mesh: NOT watertight (4 open edges): touched from its outside only" in text.out
+    loaded = load_scene(scene)
+    sheet_renderer = loaded.objects[1].renderer
+    for side, sign in (("outside", 1.0), ("behind", -1.0)):
+        sheet_renderer.reset((-0.3, 0.3 + sign * 0.01, -0.3))
+        for d in np.linspace(0.01, -0.005, 16):
+            contact = sheet_renderer.step((-0.3, 0.3 + sign * d, -0.3))
+        assert contact.in_contact == (side == "outside")
+
+
 @pytest.mark.parametrize(
     ("make", "needle"),
     [

@@ -2,7 +2,14 @@
 
 from tchi_web.core.errors import ParameterError, TchiError
 from tchi_web.core.hardware import HardwareSpec
-from tchi_web.core.mapping import FORCE_LIMIT_N, STRATEGIES, MappedForce, Strategy, map_force
+from tchi_web.core.mapping import (
+    FORCE_LIMIT_N,
+    STRATEGIES,
+    MappedForce,
+    Strategy,
+    map_force,
+    map_force_floats,
+)
 from tchi_web.core.model import (
     SINGULAR_TOLERANCE_M,
     ForceCheck,
@@ -52,6 +59,7 @@ __all__ = [
     "inverse_kinematics",
     "jacobian_determinant",
     "map_force",
+    "map_force_floats",
     "statics_jacobian",
     "velocity_jacobian",
 ]

@@ -32,6 +32,7 @@ import numpy as np
 
 from tchi_web.core.errors import ParameterError
 from tchi_web.core.model import (
+    POSITION_LIMIT_M,
     Geometry,
     TensionLimits,
     pose_frame,
@@ -40,10 +41,18 @@ from tchi_web.core.model import (
     vec3,
 )
 
-__all__ = ["FORCE_LIMIT_N", "STRATEGIES", "MappedForce", "Strategy", "map_force"]
+__all__ = [
+    "FORCE_LIMIT_N",
+    "STRATEGIES",
+    "MappedForce",
+    "Strategy",
+    "map_force",
+    "map_force_floats",
+]
 
 Strategy = Literal["nearest", "clamp", "scale"]
 STRATEGIES: tuple[Strategy, ...] = get_args(Strategy)
+Vec3f = tuple[float, float, float]
 
 FORCE_LIMIT_N = 1e6
 """Desired forces longer than this (N) are first shortened to it along their direction, so
@@ -176,6 +185,77 @@ def _scale(t0: tuple[float, float, float], lo: float, hi: float) -> tuple[float,
     return lo + s * (t0[0] - lo), lo + s * (t0[1] - lo), lo + s * (t0[2] - lo)
 
 
+def map_force_floats(
+    geometry: Geometry,
+    x: float,
+    y: float,
+    z: float,
+    fx: float,
+    fy: float,
+    fz: float,
+    t_min: float,
+    t_max: float,
+    strategy: Strategy = "nearest",
+) -> tuple[Vec3f, Vec3f, float, tuple[int, ...], bool]:
+    """`map_force` on Python floats, for the servo loop: no arrays are made.
+
+    Args:
+        x, y, z: fingertip P, m. fx, fy, fz: desired force, N. t_min, t_max: tension box, N.
+
+    Returns:
+        ``(force, tensions, error, saturated, feasible)`` as `MappedForce` holds them, with the
+        force (N) and tensions (N) as 3-tuples.
+
+    Raises:
+        SingularPoseError: P on the base plane.
+        ParameterError: a non-finite input, P beyond `POSITION_LIMIT_M`, or an unknown
+            strategy.
+    """
+    if not (-POSITION_LIMIT_M <= x <= POSITION_LIMIT_M) or not (
+        -POSITION_LIMIT_M <= y <= POSITION_LIMIT_M and -POSITION_LIMIT_M <= z <= POSITION_LIMIT_M
+    ):  # NaN fails every comparison
+        raise ParameterError(
+            f"position ({x}, {y}, {z}) m must be finite and within ±{POSITION_LIMIT_M:g} m"
+        )
+    if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
+        raise ParameterError(f"desired force must be finite, got ({fx}, {fy}, {fz})")
+    frame = pose_frame(geometry, x, y, z)
+    norm = math.hypot(fx, fy, fz)  # no overflow for a huge force
+    shrink = 1.0 if norm <= FORCE_LIMIT_N else FORCE_LIMIT_N / norm
+    f = (fx * shrink, fy * shrink, fz * shrink)
+    t0 = tensions_closed_form(geometry, x, y, z, frame[0], frame[1], frame[2], *f)
+    lo, hi = t_min, t_max
+    feasible = lo <= t0[0] <= hi and lo <= t0[1] <= hi and lo <= t0[2] <= hi
+    if feasible:
+        t = t0
+    else:
+        if strategy == "nearest":
+            t = _nearest(frame[3:], t0, f, lo, hi)
+        elif strategy == "clamp":
+            t = t0
+        elif strategy == "scale":
+            t = _scale(t0, lo, hi)
+        else:
+            raise ParameterError(
+                f"strategy must be one of {', '.join(STRATEGIES)}, got {strategy!r}"
+            )
+        t = (min(max(t[0], lo), hi), min(max(t[1], lo), hi), min(max(t[2], lo), hi))
+    u = frame[3:]
+    force = (
+        u[0] * t[0] + u[3] * t[1] + u[6] * t[2],
+        u[1] * t[0] + u[4] * t[1] + u[7] * t[2],
+        u[2] * t[0] + u[5] * t[1] + u[8] * t[2],
+    )
+    error = 0.0 if feasible else math.hypot(force[0] - fx, force[1] - fy, force[2] - fz)
+    t1, t2, t3 = t
+    saturated = (
+        ((1,) if t1 <= lo or t1 >= hi else ())
+        + ((2,) if t2 <= lo or t2 >= hi else ())
+        + ((3,) if t3 <= lo or t3 >= hi else ())
+    )
+    return force, t, error, saturated, feasible
+
+
 def map_force(
     geometry: Geometry,
     position: Sequence[float] | np.ndarray,
@@ -199,34 +279,14 @@ def map_force(
         raise ParameterError(f"strategy must be one of {', '.join(STRATEGIES)}, got {strategy!r}")
     x, y, z = position3(position)
     d = vec3("desired force", desired)
-    frame = pose_frame(geometry, x, y, z)
-    norm = math.hypot(*d)
-    shrink = 1.0 if norm <= FORCE_LIMIT_N else FORCE_LIMIT_N / norm
-    f = (d[0] * shrink, d[1] * shrink, d[2] * shrink)
-    t0 = tensions_closed_form(geometry, x, y, z, frame[0], frame[1], frame[2], *f)
-    lo, hi = limits.t_min, limits.t_max
-    feasible = lo <= t0[0] <= hi and lo <= t0[1] <= hi and lo <= t0[2] <= hi
-    if feasible:
-        t = t0
-    elif strategy == "nearest":
-        t = _nearest(frame[3:], t0, f, lo, hi)
-    elif strategy == "clamp":
-        t = (min(max(t0[0], lo), hi), min(max(t0[1], lo), hi), min(max(t0[2], lo), hi))
-    else:
-        t = _scale(t0, lo, hi)
-    t = (min(max(t[0], lo), hi), min(max(t[1], lo), hi), min(max(t[2], lo), hi))
-    u = frame[3:]
-    force = (
-        u[0] * t[0] + u[3] * t[1] + u[6] * t[2],
-        u[1] * t[0] + u[4] * t[1] + u[7] * t[2],
-        u[2] * t[0] + u[5] * t[1] + u[8] * t[2],
+    force, t, error, saturated, feasible = map_force_floats(
+        geometry, x, y, z, *d, limits.t_min, limits.t_max, strategy
     )
-    error = 0.0 if feasible else math.hypot(force[0] - d[0], force[1] - d[1], force[2] - d[2])
     return MappedForce(
         force=np.array(force),
         tensions=np.array(t),
         strategy=strategy,
         error=error,
-        saturated=tuple(i + 1 for i in range(3) if t[i] <= lo or t[i] >= hi),
+        saturated=saturated,
         feasible=feasible,
     )

@@ -1,10 +1,14 @@
-"""Triangle meshes prepared for haptic-rate queries, and validated loading of user meshes.
+"""Triangle meshes prepared for haptic-rate queries, and validated, cleaned loading of user meshes.
 
-A `MeshIndex` buckets triangles in a uniform grid and precomputes, per face, its outward plane
-and the dual vectors that turn a point into barycentric coordinates. A segment query (does the
-proxy's path from ``a`` to ``b`` enter the surface, and where first?) then touches only the few
-triangles in the cells the segment crosses: tens of microseconds on a 100,000-triangle mesh,
-where a brute-force closest-point query takes milliseconds.
+A `MeshIndex` buckets triangles in a uniform grid and precomputes, per face, its outward plane,
+the dual vectors that turn a point into barycentric coordinates, and the faces across its edges.
+Its compiled kernel (``_proxy.c``) answers a segment query (does the proxy's path from ``a`` to
+``b`` enter the surface, and where first?) on the few triangles in the cells the segment
+crosses, and runs the proxy's whole constraint solve for a servo tick: about a microsecond on a
+100,000-triangle mesh, where a brute-force closest-point query takes milliseconds.
+
+`load_mesh` reads any format trimesh reads and cleans it (`clean_mesh`): merged vertices, no
+degenerate or repeated faces, outward normals on closed parts, and a `MeshReport` of it.
 
 Units: metres. Faces are wound counter-clockwise seen from outside (outward normals).
 """
@@ -13,12 +17,23 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
-__all__ = ["MAX_EXTENT_M", "MAX_TRIANGLES", "MeshError", "MeshIndex", "load_mesh"]
+from tchi_web.haptics._proxy import Kernel
+
+__all__ = [
+    "MAX_EXTENT_M",
+    "MAX_TRIANGLES",
+    "MeshError",
+    "MeshIndex",
+    "MeshReport",
+    "clean_mesh",
+    "load_mesh",
+]
 
 MAX_TRIANGLES = 2_000_000
 """User meshes with more triangles than this are refused (haptic rendering needs a mesh that
@@ -28,11 +43,25 @@ MAX_EXTENT_M = 10.0
 """User meshes larger than this (m, bounding-box diagonal) are refused: the TCHI's workspace is
 under a metre, so such a mesh is in the wrong units."""
 
+MERGE_M = 1e-8
+"""Vertices closer than this (m, on a grid of this pitch) are one vertex when a mesh is cleaned:
+far below any feature a finger can feel, far above float32 rounding of a PLY or STL file of a
+part under 10 m (about 1e-7 relative, so 1e-8 m at 0.1 m)."""
+DEGENERATE_M = 1e-9
+"""Faces lower than this (m, smallest height) are removed when a mesh is cleaned: their normal
+is rounding noise."""
 ON_FACE_M = 1e-9
 """A point this close below a face's plane (m) is on the face: the proxy's projection accepts it as
 outside (`tchi_web.haptics.render`), so a segment starting there must still enter the face, or a
 touch-down landing 1e-11 m inside it would pass through (float32 PLY files make such landings
 common)."""
+GRID_PAD_M = 1e-8
+"""Faces' boxes are widened this much (m) when bucketed, so rounding at a cell's side cannot
+hide a face from a cast (the compiled kernel widens its cells alike)."""
+MAX_CONSTRAINT_STEPS = 64
+"""Casts, slides and edge walks one proxy tick may take. A tick at palpation speed needs 1-3; a
+3 m/s slide over a 1 mm mesh about 20. When it runs out the proxy stays where it got to, still
+outside every face, and goes on the next tick."""
 _MAX_CELL_ENTRIES = 8_000_000
 
 
@@ -40,12 +69,115 @@ class MeshError(ValueError):
     """A mesh that cannot be rendered: empty, not triangles, non-finite or absurdly large."""
 
 
-def load_mesh(path: str | Path, *, scale: float = 1.0) -> trimesh.Trimesh:
-    """Load a triangle mesh in any format trimesh reads, validated for haptic rendering.
+@dataclass(frozen=True, kw_only=True)
+class MeshReport:
+    """What loading did to a user mesh, and what it is (`clean_mesh`).
+
+    Attributes:
+        merged_vertices: vertices merged into another at the same place (within `MERGE_M`).
+        degenerate_faces: faces removed for having no area (a side under `DEGENERATE_M` high).
+        duplicate_faces: faces removed for repeating another's three vertices.
+        flipped_faces: faces turned round so that every normal points out (closed meshes).
+        watertight: every edge has exactly two faces: the mesh encloses a solid.
+        open_edges: edges with one face only (0 when watertight).
+        parts: connected parts (a box standing on a slab in one file is 2).
+    """
+
+    merged_vertices: int = 0
+    degenerate_faces: int = 0
+    duplicate_faces: int = 0
+    flipped_faces: int = 0
+    watertight: bool = True
+    open_edges: int = 0
+    parts: int = 1
+
+    def describe(self) -> str:
+        """One line for ``tchi-web inspect``."""
+        done = [
+            f"{n} {what}"
+            for n, what in (
+                (self.merged_vertices, "vertices merged"),
+                (self.degenerate_faces, "degenerate faces removed"),
+                (self.duplicate_faces, "duplicate faces removed"),
+                (self.flipped_faces, "faces turned outward"),
+            )
+            if n
+        ]
+        shape = (
+            "closed"
+            if self.watertight
+            else f"NOT watertight ({self.open_edges} open edges): touched from its outside only"
+        )
+        parts = f", {self.parts} parts" if self.parts > 1 else ""
+        return f"{shape}{parts}; " + (", ".join(done) if done else "nothing to clean")
+
+
+def clean_mesh(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, MeshReport]:
+    """A copy of ``mesh`` fit for the proxy, and what was done.
+
+    Vertices at the same place (within `MERGE_M`) are merged, so that faces share edges and the
+    proxy can walk from one to the next and shade across them (an STL file stores every
+    triangle's own three corners); faces with no area or repeating another are removed; a
+    closed mesh's faces are turned so that every normal points out of its part. A mesh that is
+    not watertight is kept: it is touched from the side its normals face, and flagged.
+    """
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    keys = np.round(vertices / MERGE_M).astype(np.int64)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    merged = len(vertices) - len(first)
+    faces = inverse[faces]
+    vertices = vertices[first]
+    tri = vertices[faces]
+    heights = _triangle_heights(tri)
+    repeated = (
+        (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
+    )
+    keep = ~repeated & (heights > DEGENERATE_M)
+    degenerate = int((~keep).sum())
+    faces = faces[keep]
+    _, unique = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
+    duplicate = len(faces) - len(unique)
+    faces = faces[np.sort(unique)]
+    cleaned = trimesh.Trimesh(vertices, faces, process=False)
+    cleaned.remove_unreferenced_vertices()
+    flipped = 0
+    parts = cleaned.body_count
+    if cleaned.is_watertight:
+        before = cleaned.face_normals.copy()
+        trimesh.repair.fix_normals(cleaned, multibody=True)
+        flipped = int((np.einsum("ij,ij->i", before, cleaned.face_normals) < 0).sum())
+    edges = np.sort(cleaned.edges, axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    report = MeshReport(
+        merged_vertices=merged,
+        degenerate_faces=degenerate,
+        duplicate_faces=duplicate,
+        flipped_faces=flipped,
+        watertight=bool(cleaned.is_watertight),
+        open_edges=int((counts == 1).sum()),
+        parts=int(parts),
+    )
+    return cleaned, report
+
+
+def _triangle_heights(tri: np.ndarray) -> np.ndarray:
+    """Each triangle's smallest height, m: twice its area over its longest side. (F, 3, 3)."""
+    double_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    sides = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    return np.divide(double_area, sides, out=np.zeros_like(double_area), where=sides > 0)
+
+
+def load_mesh(path: str | Path, *, scale: float = 1.0) -> tuple[trimesh.Trimesh, MeshReport]:
+    """Load a triangle mesh in any format trimesh reads, validated and cleaned (`clean_mesh`).
 
     Args:
         path: mesh file.
         scale: factor applied to the vertices (e.g. 0.001 for a file in millimetres).
+
+    Returns:
+        The cleaned mesh, m, and what cleaning did.
 
     Raises:
         MeshError: missing or unreadable file, no triangles, non-finite vertices, more than
@@ -62,7 +194,10 @@ def load_mesh(path: str | Path, *, scale: float = 1.0) -> trimesh.Trimesh:
         raise MeshError(f"{path}: contains no triangles")
     mesh = trimesh.Trimesh(loaded.vertices * float(scale), loaded.faces, process=False)
     check_mesh(mesh, str(path))
-    return mesh
+    cleaned, report = clean_mesh(mesh)
+    if len(cleaned.faces) == 0:
+        raise MeshError(f"{path}: all triangles are degenerate")
+    return cleaned, report
 
 
 def check_mesh(mesh: trimesh.Trimesh, name: str) -> None:
@@ -98,7 +233,8 @@ class MeshIndex:
     Attributes:
         vertices, faces: as given (float64, int64).
         normals: (F, 3) outward unit face normals.
-        vertex_normals: (V, 3) area-weighted unit vertex normals, for force shading.
+        vertex_normals: (V, 3) area-weighted unit vertex normals (force shading splits them at
+            creases: `corner_normals`).
         face_data: per face a list of 12 floats used by the renderer's fast path:
             normal (3), plane offset n·v0, dual vector d1 (3), d1·v0, dual vector d2 (3), d2·v0,
             so that for a point q in the plane the barycentric coordinates are
@@ -138,21 +274,21 @@ class MeshIndex:
             ]
         )
         packed[~good, 3] = math.inf  # degenerate faces can never be crossed
-        self._planes4 = np.column_stack([normals, -packed[:, 3]])  # n·q - o = [n, -o]·[q, 1]
+        self._packed = packed
         self.face_data: list[list[float]] = packed.tolist()
+        self._cross = cross
         vn = np.zeros_like(self.vertices)
         for k in range(3):
             np.add.at(vn, self.faces[:, k], cross)
         norm = np.linalg.norm(vn, axis=1, keepdims=True)
         self.vertex_normals = np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
-        self._vn_list: list[list[float]] = self.vertex_normals.tolist()
         self._face_list: list[list[int]] = self.faces.tolist()
         self._build_adjacency()
         self._build_grid(tri, cell)
 
     def _build_adjacency(self) -> None:
         """``neighbours[f][k]``: the face across the edge of f opposite its vertex k (-1 at a
-        boundary); ``convex[f][k]``: that neighbour bends away below f's plane."""
+        boundary); ``convex[f][k]``: that neighbour bends away below f's plane or lies in it."""
         faces = self.faces
         n = len(faces)
         edges = np.stack([faces[:, [1, 2]], faces[:, [2, 0]], faces[:, [0, 1]]], axis=1)
@@ -176,7 +312,7 @@ class MeshIndex:
             off_edge = (g_faces != shared[:, :1]) & (g_faces != shared[:, 1:])
             q = self.vertices[g_faces[np.arange(len(g)), np.argmax(off_edge, axis=1)]]
             height = np.einsum("ij,ij->i", self.normals[f_ids], q - self.vertices[faces[f_ids, 0]])
-            convex[f_ids, k] = height <= 0.0
+            convex[f_ids, k] = height <= ON_FACE_M  # flat counts as convex: walk across
         self.neighbours: list[list[int]] = neighbours.tolist()
         self.convex: list[list[bool]] = convex.tolist()
         order = np.argsort(faces.ravel(), kind="stable")
@@ -184,57 +320,13 @@ class MeshIndex:
         splits = np.split(order // 3, np.cumsum(counts)[:-1])
         self.vertex_faces: list[list[int]] = [part.tolist() for part in splits]
 
-    def exit_edge(
-        self, face: int, a: tuple[float, float, float], b: tuple[float, float, float]
-    ) -> tuple[float, int] | None:
-        """Where the segment a -> b (in ``face``'s plane, a inside) leaves the triangle.
-
-        Returns ``(lam, k)``: the point a + lam (b - a) on the edge opposite vertex k, or None
-        when b is inside the triangle too.
-        """
-        wa = self.barycentric(face, a)
-        wb = self.barycentric(face, b)
-        best = None
-        for k in range(3):
-            if wb[k] < -1e-12:
-                drop = wa[k] - wb[k]
-                lam = max(wa[k], 0.0) / drop if drop > 0.0 else 0.0
-                if best is None or lam < best[0]:
-                    best = (lam, k)
-        return best
-
-    def closest_in_fan(
-        self, vertex: int, x: tuple[float, float, float]
-    ) -> tuple[tuple[float, float, float], int]:
-        """Nearest point to x (m) on the faces around ``vertex``: ``(point, face)``."""
-        best, best_face, best_d2 = x, -1, math.inf
-        vl = self.vertices
-        for face in self.vertex_faces[vertex]:
-            a, b, c = (vl[i] for i in self._face_list[face])
-            q = _closest_on_triangle(np.asarray(x), a, b, c)
-            d2 = float(np.dot(q - x, q - x))
-            if d2 < best_d2:
-                best, best_face, best_d2 = (float(q[0]), float(q[1]), float(q[2])), face, d2
-        return best, best_face
-
-    def nearest_vertex(self, face: int, q: tuple[float, float, float]) -> int:
-        """The vertex of ``face`` nearest q."""
-        return min(self._face_list[face], key=lambda v: math.dist(self.vertices[v].tolist(), q))
-
-    def shared_edge(self, face: int, other: int) -> tuple[int, int]:
-        """The two vertex ids of the edge ``face`` and ``other`` share."""
-        a = self._face_list[face]
-        b = set(self._face_list[other])
-        i, j = (v for v in a if v in b)
-        return i, j
-
     def _build_grid(self, tri: np.ndarray, cell: float | None) -> None:
-        lo = tri.min(axis=1)
-        hi = tri.max(axis=1)
+        lo = tri.min(axis=1) - GRID_PAD_M
+        hi = tri.max(axis=1) + GRID_PAD_M
         if cell is None:
             edges = np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1)
             cell = 2.0 * float(np.median(edges[edges > 0])) if np.any(edges > 0) else 1.0
-        self.origin = lo.min(axis=0) - 1e-9
+        self.origin = lo.min(axis=0) - GRID_PAD_M
         while True:
             first = np.floor((lo - self.origin) / cell).astype(np.int64)
             last = np.floor((hi - self.origin) / cell).astype(np.int64)
@@ -251,58 +343,32 @@ class MeshIndex:
                     sel = (span[:, 0] > dx) & (span[:, 1] > dy) & (span[:, 2] > dz)
                     keys.append(first[sel] + (dx, dy, dz))
                     ids.append(face_ids[sel])
-        keys_all = np.concatenate(keys)
-        ids_all = np.concatenate(ids)
-        order = np.lexsort((keys_all[:, 2], keys_all[:, 1], keys_all[:, 0]))
-        keys_all, ids_all = keys_all[order], ids_all[order]
-        boundaries = np.flatnonzero(np.any(np.diff(keys_all, axis=0) != 0, axis=1)) + 1
-        starts = np.concatenate([[0], boundaries])
-        ends = np.concatenate([boundaries, [len(keys_all)]])
-        self._grid: dict[tuple[int, int, int], np.ndarray] = {
-            tuple(keys_all[s].tolist()): ids_all[s:e] for s, e in zip(starts, ends, strict=True)
-        }
-        self._empty = np.empty(0, dtype=np.int64)
-        self._last_range: tuple[int, ...] | None = None
-        self._last_ids = self._empty
-        self._last_planes = self._planes4[:0]
-
-    def candidates(self, lo: tuple[float, ...], hi: tuple[float, ...]) -> np.ndarray:
-        """Ids of faces in the grid cells overlapping the box [lo, hi] (m), possibly more.
-
-        The last answer is reused while it covers the box: the casts of one servo tick, and
-        of the next ticks, mostly fall in the same few cells.
-        """
-        o, c = self.origin, self.cell
-        i0 = math.floor((lo[0] - o[0]) / c)
-        j0 = math.floor((lo[1] - o[1]) / c)
-        k0 = math.floor((lo[2] - o[2]) / c)
-        i1 = math.floor((hi[0] - o[0]) / c)
-        j1 = math.floor((hi[1] - o[1]) / c)
-        k1 = math.floor((hi[2] - o[2]) / c)
-        last = self._last_range
-        if (
-            last is not None
-            and last[0] <= i0
-            and last[1] <= j0
-            and last[2] <= k0
-            and i1 <= last[3]
-            and j1 <= last[4]
-            and k1 <= last[5]
-        ):
-            return self._last_ids  # a superset of candidates is as good
-        key = (i0, j0, k0, i1, j1, k1)
-        grid = self._grid
-        found = [
-            grid[(i, j, k)]
-            for i in range(i0, i1 + 1)
-            for j in range(j0, j1 + 1)
-            for k in range(k0, k1 + 1)
-            if (i, j, k) in grid
-        ]
-        ids = self._empty if not found else found[0] if len(found) == 1 else np.concatenate(found)
-        self._last_range, self._last_ids = key, ids
-        self._last_planes = self._planes4[ids]
-        return ids
+        cells = np.concatenate(keys)
+        dims = cells.max(axis=0) + 1
+        linear = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+        order = np.argsort(linear, kind="stable")
+        linear, cell_faces = linear[order], np.concatenate(ids)[order]
+        cell_keys, starts = np.unique(linear, return_index=True)
+        counts = np.array([len(f) for f in self.vertex_faces], dtype=np.int64)
+        self._arrays = (  # the kernel reads these in place: they live as long as it does
+            self.vertices,
+            self.faces,
+            np.ascontiguousarray(self._packed),
+            np.array(self.neighbours, dtype=np.int64).reshape(-1, 3),
+            np.array(self.convex, dtype=np.bool_).reshape(-1, 3),
+            np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+            np.array([f for fs in self.vertex_faces for f in fs] or [0], dtype=np.int64),
+            np.ascontiguousarray(cell_keys, dtype=np.int64),
+            np.append(starts, len(linear)).astype(np.int64),
+            np.ascontiguousarray(cell_faces, dtype=np.int64),
+        )
+        self.kernel = Kernel(
+            *self._arrays,
+            tuple(self.origin.tolist()),
+            self.cell,
+            (int(dims[0]), int(dims[1]), int(dims[2])),
+            MAX_CONSTRAINT_STEPS,
+        )
 
     def first_hit(
         self,
@@ -310,35 +376,14 @@ class MeshIndex:
         b: tuple[float, float, float],
         skip: Sequence[int] = (),
     ) -> tuple[float, int] | None:
-        """First entry of the segment a -> b into the surface (crossing a face from outside).
+        """First entry of the segment a -> b (m) into the surface (crossing a face from outside).
 
-        Returns ``(s, face)`` with the crossing point a + s (b - a), 0 <= s <= 1, or None.
-        Faces in ``skip`` (those already holding a proxy) are ignored.
+        A face is entered when a is outside its plane or on it (no more than `ON_FACE_M` below)
+        and b is strictly inside, crossing within the triangle. Returns ``(s, face)`` with the
+        crossing point a + s (b - a), 0 <= s <= 1 (the smallest s; ties go to the lowest face
+        id), or None. Faces in ``skip`` (those already holding a proxy) are ignored.
         """
-        lo = (min(a[0], b[0]), min(a[1], b[1]), min(a[2], b[2]))
-        hi = (max(a[0], b[0]), max(a[1], b[1]), max(a[2], b[2]))
-        ids = self.candidates(lo, hi)
-        if len(ids) == 0:
-            return None
-        heights = self._last_planes @ ((a[0], b[0]), (a[1], b[1]), (a[2], b[2]), (1.0, 1.0))
-        cross = np.flatnonzero((heights[:, 0] >= -ON_FACE_M) & (heights[:, 1] < 0.0))
-        if len(cross) == 0:
-            return None
-        best: tuple[float, int] | None = None
-        dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-        found = ids[cross].tolist()
-        for (ha, hb), face in zip(heights[cross].tolist(), found, strict=True):
-            drop = ha - hb
-            s = ha / drop if drop > 0.0 else 0.0
-            if (best is not None and s >= best[0]) or face in skip:
-                continue
-            f = self.face_data[face]
-            qx, qy, qz = a[0] + s * dx, a[1] + s * dy, a[2] + s * dz
-            u = f[4] * qx + f[5] * qy + f[6] * qz - f[7]
-            v = f[8] * qx + f[9] * qy + f[10] * qz - f[11]
-            if u >= -1e-9 and v >= -1e-9 and u + v <= 1.0 + 1e-9:
-                best = (max(s, 0.0), face)
-        return best
+        return self.kernel.first_hit(a, b, skip)
 
     def barycentric(self, face: int, q: tuple[float, float, float]) -> tuple[float, float, float]:
         """Barycentric weights (w0, w1, w2) of point q (m) projected into ``face``'s plane."""
@@ -354,46 +399,54 @@ class MeshIndex:
         v = f[8] * q[0] + f[9] * q[1] + f[10] * q[2] - f[11]
         return u >= -1e-9 and v >= -1e-9 and u + v <= 1.0 + 1e-9
 
-    def shaded_normal(self, face: int, weights: tuple[float, float, float]) -> tuple[float, ...]:
-        """Unit normal interpolated from the vertex normals (force shading)."""
-        i0, i1, i2 = self._face_list[face]
-        a, b, c = self._vn_list[i0], self._vn_list[i1], self._vn_list[i2]
-        w0, w1, w2 = weights
-        nx = w0 * a[0] + w1 * b[0] + w2 * c[0]
-        ny = w0 * a[1] + w1 * b[1] + w2 * c[1]
-        nz = w0 * a[2] + w1 * b[2] + w2 * c[2]
-        norm = math.sqrt(nx * nx + ny * ny + nz * nz)
-        if norm < 1e-12:
-            return tuple(self.face_data[face][0:3])
-        return nx / norm, ny / norm, nz / norm
+    def corner_normals(self, crease_angle_deg: float) -> np.ndarray:
+        """Force-shading normals split at creases: (F, 3, 3), one unit normal per face corner.
+
+        Round each vertex, its faces fall into groups joined across edges that turn by no more
+        than ``crease_angle_deg`` (degrees, `creases`); each corner takes the area-weighted
+        mean normal of its group. A smooth surface so shades continuously across its edges,
+        while a sharp edge keeps each side's own normal (a cube's face feels flat up to its
+        edges).
+        """
+        faces = self.faces
+        n = len(faces)
+        nb = np.array(self.neighbours, dtype=np.int64).reshape(-1, 3)
+        smooth = ~self.creases(crease_angle_deg)
+        f_ids, k_ids = np.nonzero(smooth)
+        g_ids = nb[f_ids, k_ids]
+        pairs = []
+        for shift in (1, 2):  # the two ends of the edge opposite vertex k
+            pos_f = (k_ids + shift) % 3
+            v = faces[f_ids, pos_f]
+            pos_g = np.argmax(faces[g_ids] == v[:, None], axis=1)
+            pairs.append(np.column_stack([3 * f_ids + pos_f, 3 * g_ids + pos_g]))
+        edges = np.concatenate(pairs) if pairs else np.empty((0, 2), np.int64)
+        label = np.arange(3 * n)
+        while True:  # connected corners share the smallest label (a fan takes a few rounds)
+            low = np.minimum(label[edges[:, 0]], label[edges[:, 1]])
+            new = label.copy()
+            np.minimum.at(new, edges[:, 0], low)
+            np.minimum.at(new, edges[:, 1], low)
+            new = new[new]
+            if np.array_equal(new, label):
+                break
+            label = new
+        weighted = np.repeat(self._cross, 3, axis=0)
+        total = np.column_stack([np.bincount(label, weighted[:, i], 3 * n) for i in range(3)])
+        group = total[label]
+        norm = np.linalg.norm(group, axis=1, keepdims=True)
+        flat = np.repeat(self.normals, 3, axis=0)
+        out = np.where(norm > 1e-300, group / np.where(norm > 1e-300, norm, 1.0), flat)
+        return out.reshape(n, 3, 3)
+
+    def creases(self, crease_angle_deg: float) -> np.ndarray:
+        """(F, 3) bool: the edge of each face opposite its vertex k turns more than
+        ``crease_angle_deg`` (degrees) to the neighbour across it, or is an open border."""
+        cos_limit = math.cos(math.radians(min(max(crease_angle_deg, 0.0), 180.0)))
+        nb = np.array(self.neighbours, dtype=np.int64).reshape(-1, 3)
+        turn = np.einsum("ij,ikj->ik", self.normals, self.normals[np.maximum(nb, 0)])
+        return (nb < 0) | (turn < cos_limit - 1e-12)
 
     def face_vertices(self, face: int) -> list[int]:
         """The three vertex ids of ``face``."""
         return self._face_list[face]
-
-
-def _closest_on_triangle(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Closest point to p on triangle abc (Voronoi regions of vertices, edges, face)."""
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = ab @ ap, ac @ ap
-    if d1 <= 0 and d2 <= 0:
-        return a
-    bp = p - b
-    d3, d4 = ab @ bp, ac @ bp
-    if d3 >= 0 and d4 <= d3:
-        return b
-    vc = d1 * d4 - d3 * d2
-    if vc <= 0 and d1 >= 0 and d3 <= 0:
-        return a + d1 / (d1 - d3) * ab
-    cp = p - c
-    d5, d6 = ab @ cp, ac @ cp
-    if d6 >= 0 and d5 <= d6:
-        return c
-    vb = d5 * d2 - d1 * d6
-    if vb <= 0 and d2 >= 0 and d6 <= 0:
-        return a + d2 / (d2 - d6) * ac
-    va = d3 * d6 - d5 * d4
-    if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
-        return b + (d4 - d3) / ((d4 - d3) + (d5 - d6)) * (c - b)
-    denom = 1.0 / (va + vb + vc)
-    return a + ab * (vb * denom) + ac * (vc * denom)

@@ -26,7 +26,7 @@ import trimesh
 
 from tchi_web.core import Geometry, TchiError, VecLike
 from tchi_web.haptics.anatomy import ASSETS, Anatomy, load_back
-from tchi_web.haptics.mesh import MeshError, MeshIndex, load_mesh
+from tchi_web.haptics.mesh import MeshError, MeshIndex, MeshReport, load_mesh
 from tchi_web.haptics.render import (
     Contact,
     Corner,
@@ -306,6 +306,7 @@ def _material(table: SceneTable, ctx: LoadContext) -> Material:
         damping=table.number("damping", base.damping, low=0.0, high=1e3),
         friction=parse_friction(table, base.friction),
         shading=base.shading,
+        crease_angle_deg=base.crease_angle_deg,
         max_force=base.max_force,
     )
 
@@ -363,9 +364,10 @@ class MeshObject(_MeshBacked):
 
     type = "mesh"
 
-    def __init__(self, name: str, renderer: ProxyMesh, mesh: trimesh.Trimesh):
+    def __init__(self, name: str, renderer: ProxyMesh, mesh: trimesh.Trimesh, report: MeshReport):
         super().__init__(name, renderer)
         self.mesh = mesh
+        self.report = report
 
     @classmethod
     def parse(cls, table: SceneTable, name: str, ctx: LoadContext) -> MeshObject:
@@ -374,12 +376,12 @@ class MeshObject(_MeshBacked):
         scale = table.number("scale", 1.0, positive=True)
         offset = table.vector("offset", (0.0, 0.0, 0.0))
         try:
-            mesh = load_mesh((ctx.folder / rel).resolve(), scale=scale)
+            mesh, report = load_mesh((ctx.folder / rel).resolve(), scale=scale)
         except MeshError as exc:
             table.fail("path", str(exc))
         mesh.apply_translation(offset)
         index = MeshIndex(mesh.vertices, mesh.faces)
-        return cls(name, ProxyMesh(name, index, **material.as_kwargs()), mesh)
+        return cls(name, ProxyMesh(name, index, **material.as_kwargs()), mesh, report)
 
     def drawables(self, geometry: Geometry) -> list[Drawable]:
         return [Drawable(self.name, self.mesh.vertices, self.mesh.faces)]

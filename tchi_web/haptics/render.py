@@ -42,10 +42,8 @@ __all__ = [
 
 Vec = tuple[float, float, float]
 _EPS = 1e-12
-MAX_CONSTRAINT_STEPS = 24
-"""Casts, slides and edge walks one proxy update may take; a tick at palpation speed needs 1-3,
-a fast slide over a fine mesh a dozen. When it runs out the proxy stays where it got to (still
-outside every face) and goes on the next tick."""
+ON_EDGE = 1e-9
+"""A barycentric weight this small (dimensionless) puts the proxy on the opposite edge."""
 _LIFT = 1e-7
 """The proxy is kept this far (m) outside its faces, so a path never starts on a vertex."""
 
@@ -73,7 +71,8 @@ class Material:
         stiffness: spring between device point and proxy, N/m.
         damping: normal damping in contact, N·s/m.
         friction: Coulomb friction at the proxy.
-        shading: interpolate vertex normals for the force direction.
+        shading: interpolate normals over each face for the force direction.
+        crease_angle_deg: shading does not smooth across edges sharper than this, degrees.
         max_force: cap on the normal force, N.
     """
 
@@ -81,13 +80,21 @@ class Material:
     damping: float = 0.5
     friction: Friction = field(default_factory=Friction)
     shading: bool = True
+    crease_angle_deg: float = 30.0
     max_force: float = 15.0
 
     def as_kwargs(self) -> dict:
         """The fields as keyword arguments of `ProxyMesh`."""
         return {
             f: getattr(self, f)
-            for f in ("stiffness", "damping", "friction", "shading", "max_force")
+            for f in (
+                "stiffness",
+                "damping",
+                "friction",
+                "shading",
+                "crease_angle_deg",
+                "max_force",
+            )
         }
 
 
@@ -302,7 +309,9 @@ class ProxyMesh:
             and the tangential friction spring of every mesh).
         damping: normal damping in contact, N·s/m.
         friction: Coulomb friction.
-        shading: interpolate vertex normals for the force direction (smooth facets).
+        shading: interpolate normals over each face for the force direction (smooth facets).
+        crease_angle_deg: edges sharper than this (degrees) split the shading normals, so flat
+            faces feel flat up to a sharp edge (`MeshIndex.corner_normals`).
         max_force: cap on the normal force, N.
         tissue, bone_depth, regions: layered tissue: the normal force comes from ``tissue``
             with the per-vertex bone depth (V,) (m) interpolated under the proxy, and
@@ -318,6 +327,7 @@ class ProxyMesh:
         damping: float = DEFAULT_MATERIAL.damping,
         friction: Friction = DEFAULT_MATERIAL.friction,
         shading: bool = DEFAULT_MATERIAL.shading,
+        crease_angle_deg: float = DEFAULT_MATERIAL.crease_angle_deg,
         max_force: float = DEFAULT_MATERIAL.max_force,
         tissue: Tissue | None = None,
         bone_depth: np.ndarray | None = None,
@@ -329,6 +339,13 @@ class ProxyMesh:
         self.damping = float(damping)
         self.friction = friction
         self.shading = shading
+        self.crease_angle_deg = float(crease_angle_deg)
+        self._corner_normals: list[list[list[float]]] = (
+            index.corner_normals(self.crease_angle_deg).tolist() if shading else []
+        )
+        self._creased: list[list[bool]] = (
+            index.creases(self.crease_angle_deg).tolist() if shading else []
+        )
         self.max_force = float(max_force)
         self.tissue = tissue
         self.bone_depth = None if bone_depth is None else np.asarray(bone_depth, float).tolist()
@@ -345,112 +362,24 @@ class ProxyMesh:
         self.faces = []
         self.stuck = False
 
-    def _planes(self, faces: list[int]) -> list[tuple[Vec, float]]:
-        fd = self.index.face_data
-        return [((fd[f][0], fd[f][1], fd[f][2]), fd[f][3]) for f in faces]
-
-    def _below(self, face: int, x: Vec) -> bool:
-        f = self.index.face_data[face]
-        return f[0] * x[0] + f[1] * x[1] + f[2] * x[2] < f[3]
-
     def _constrain(self, x: Vec) -> tuple[Vec, list[int]]:
-        """Move the proxy towards x over the surface; returns the goal and its faces.
+        """Move the proxy towards x (m) over the surface; returns the goal and its faces (0-3).
 
-        The proxy casts towards its target and stops on the first face it enters; the target
-        becomes the point nearest x on the planes met so far (up to three: concave edges and
-        corners hold it between them). Sliding on one face, it walks over convex edges onto
-        the next face, and settles on the edge when the next face's nearest point lies back
-        across it, so it never floats off a convex vertex.
+        One rule moves the proxy, in `MeshIndex`'s compiled kernel: it goes only along
+        segments cast against every face of the mesh, and stops on the first face its path
+        enters (a start on a face's plane, or up to `ON_FACE_M` below it, counts as outside, so
+        a touch-down landing a rounding error inside is still caught). The target is then the
+        point nearest x in the half-spaces of the faces met: up to three, and only faces that
+        make an inner corner with each other (part of one lies outside the other's plane by
+        more than `ON_FACE_M`), so concave edges and corners, and parts standing on or crossing
+        each other, hold it between them, while a face met at once on a convex edge or vertex
+        replaces the last. Leaving its faces' triangles, the proxy walks over a convex edge onto
+        the next face, slides off an open border, or is held by a concave neighbour too. When a
+        walk comes back to a face it has left, or turns on the spot, x is nearest an edge or
+        vertex of the faces met, and the exact nearest point on them and the fan of the nearest
+        vertex is the goal. After `MAX_CONSTRAINT_STEPS` casts the proxy stays where it got to.
         """
-        idx = self.index
-        current, target = self.proxy, x
-        faces: list[int] = []
-        left: list[int] = []  # the face just walked off over a convex edge
-        visited: list[int] = []
-        hits: list[int] = []
-        for _ in range(MAX_CONSTRAINT_STEPS):
-            hit = idx.first_hit(current, target, faces + left)
-            left = []
-            if hit is not None:
-                s, face = hit
-                if s < 1e-9 and face in hits:  # turning round a saddle vertex: solve its fan
-                    vertex = idx.nearest_vertex(face, current)
-                    point, fan_face = idx.closest_in_fan(vertex, x)
-                    return point, [fan_face]
-                hits.append(face)
-                current = _lerp(current, target, s)
-                faces = [*faces[-2:], face]
-                target = _project_half_spaces(x, self._planes(faces))
-                faces = [f for f in faces if self._on_plane(f, target)]
-                if not faces:
-                    target = x
-                elif len(faces) == 1 and idx.contains(faces[0], target):
-                    return target, faces  # a slide within one triangle meets no other face
-                continue
-            if len(faces) != 1:
-                return target, faces
-            f = faces[0]
-            exit_ = idx.exit_edge(f, current, target)
-            if exit_ is None or idx.neighbours[f][exit_[1]] < 0 or not idx.convex[f][exit_[1]]:
-                return target, faces  # inside, past an open border, or onto a concave edge
-            nb = idx.neighbours[f][exit_[1]]
-            current = _lerp(current, target, exit_[0])
-            left = [f]
-            if nb in visited:  # circling a convex vertex: the nearest point is the vertex
-                common = set(idx.face_vertices(f)) & set(idx.face_vertices(nb))
-                common &= set.intersection(*(set(idx.face_vertices(v)) for v in visited))
-                if common:
-                    return tuple(idx.vertices[common.pop()].tolist()), [f, nb]
-                return current, [f]
-            visited.append(f)
-            if not self._below(nb, x):
-                faces, target = [], x
-                continue
-            g = _project_plane(x, self._planes([nb])[0])
-            p1, p2 = idx.shared_edge(f, nb)
-            far = next(k for k, v in enumerate(idx.face_vertices(nb)) if v not in (p1, p2))
-            if idx.barycentric(nb, g)[far] < 0.0:  # the nearest point is back across the edge
-                return _on_segment(x, idx.vertices[p1], idx.vertices[p2]), [f, nb]
-            faces, target = [nb], g
-            if idx.contains(nb, g):
-                return g, faces
-        return current, faces
-
-    def _on_plane(self, face: int, q: Vec) -> bool:
-        f = self.index.face_data[face]
-        return abs(f[0] * q[0] + f[1] * q[1] + f[2] * q[2] - f[3]) < 1e-9
-
-    def _fast(self, x: Vec) -> tuple[Vec, list[int]] | None:
-        """The goal when it stays on last tick's faces (one face, or two sharing an edge).
-
-        Moving within those closed triangles crosses no other face of a manifold mesh, so no
-        grid query is needed: most ticks of palpation take this path.
-        """
-        faces = self.faces
-        if not faces or len(faces) > 2:
-            return None
-        if len(faces) == 2:
-            a, b = faces
-            nbs = self.index.neighbours[a]
-            if b not in nbs or self.index.convex[a][nbs.index(b)]:
-                return None  # a convex edge: the proxy may walk off it, ask the full query
-        fd = self.index.face_data
-        planes = self._planes(faces)
-        if all(n[0] * x[0] + n[1] * x[1] + n[2] * x[2] >= o for n, o in planes):
-            return None  # lifting off: the path may meet other faces
-        if len(faces) == 1:
-            g = _project_plane(x, planes[0])
-        else:  # a concave edge: one face or both may hold the proxy
-            g = _project_half_spaces(x, planes)
-            faces = [f for f in faces if self._on_plane(f, g)]
-        margin = 1e-9 if len(faces) == 1 else -1e-9
-        for f in faces:
-            d = fd[f]
-            u = d[4] * g[0] + d[5] * g[1] + d[6] * g[2] - d[7]
-            w = d[8] * g[0] + d[9] * g[1] + d[10] * g[2] - d[11]
-            if u < margin or w < margin or u + w > 1.0 - margin:
-                return None
-        return g, faces
+        return self.index.kernel.constrain(self.proxy, x)
 
     def step(self, x: Vec, v: Vec = (0.0, 0.0, 0.0)) -> Contact:
         """Advance the proxy to the device point x (m) with velocity v (m/s)."""
@@ -461,8 +390,7 @@ class ProxyMesh:
             if held is not None:
                 return held
         was_free = not self.faces
-        fast = self._fast(x)
-        goal, faces = fast if fast is not None else self._constrain(x)
+        goal, faces = self._constrain(x)
         self.faces = faces
         dx, dy, dz = goal[0] - x[0], goal[1] - x[1], goal[2] - x[2]
         depth = math.sqrt(dx * dx + dy * dy + dz * dz)
@@ -492,7 +420,7 @@ class ProxyMesh:
 
     def _contact(self, x, v, proxy, goal, n, depth, face, weights, normal_force, layer) -> Contact:
         """The force: normal force along the (shaded) normal, friction spring, damping."""
-        ns = self.index.shaded_normal(face, weights) if self.shading else n
+        ns = self._shaded_normal(face, weights, n) if self.shading else n
         vn = v[0] * n[0] + v[1] * n[1] + v[2] * n[2]
         magnitude = max(normal_force - self.damping * vn, 0.0)
         k = self.stiffness
@@ -500,6 +428,28 @@ class ProxyMesh:
         force = (magnitude * ns[0] + k * tx, magnitude * ns[1] + k * ty, magnitude * ns[2] + k * tz)
         self.proxy = (proxy[0] + _LIFT * n[0], proxy[1] + _LIFT * n[1], proxy[2] + _LIFT * n[2])
         return Contact(force, proxy, True, depth, layer, face)
+
+    def _shaded_normal(self, face: int, weights: Vec, n: Vec) -> Vec:
+        """The force direction with shading: the corner normals of ``face`` interpolated at
+        barycentric ``weights`` (unit). On a crease (an edge sharper than the crease angle, or
+        an open border), or held by more faces than one, the proxy is on a sharp edge or in a
+        corner and the force goes straight out along ``n`` (x to the proxy), as unshaded."""
+        if len(self.faces) != 1:
+            return n
+        creased = self._creased[face]
+        for k in range(3):
+            if weights[k] <= ON_EDGE and creased[k]:
+                return n
+        a, b, c = self._corner_normals[face]
+        w0, w1, w2 = weights
+        nx = w0 * a[0] + w1 * b[0] + w2 * c[0]
+        ny = w0 * a[1] + w1 * b[1] + w2 * c[1]
+        nz = w0 * a[2] + w1 * b[2] + w2 * c[2]
+        norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if norm < 1e-12:
+            f = self.index.face_data[face]
+            return f[0], f[1], f[2]
+        return nx / norm, ny / norm, nz / norm
 
     def _hold(self, x: Vec, v: Vec) -> Contact | None:
         """The stuck proxy, if x is still inside the static friction cone anchored at it."""
@@ -623,20 +573,6 @@ class Corner:
         proxy = _project_half_spaces(x, planes)
         depth = math.sqrt(sum((proxy[i] - x[i]) ** 2 for i in range(3)))
         return Contact(force, proxy, True, depth, "surface")  # type: ignore[arg-type]
-
-
-def _lerp(a: Vec, b: Vec, s: float) -> Vec:
-    return a[0] + s * (b[0] - a[0]), a[1] + s * (b[1] - a[1]), a[2] + s * (b[2] - a[2])
-
-
-def _on_segment(x: Vec, p1: np.ndarray, p2: np.ndarray) -> Vec:
-    """The point of segment p1-p2 nearest x."""
-    a = p1.tolist()
-    d = (p2 - p1).tolist()
-    dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-    t = ((x[0] - a[0]) * d[0] + (x[1] - a[1]) * d[1] + (x[2] - a[2]) * d[2]) / dd if dd else 0.0
-    t = min(max(t, 0.0), 1.0)
-    return a[0] + t * d[0], a[1] + t * d[1], a[2] + t * d[2]
 
 
 def _unit(v: VecLike, name: str) -> Vec:

@@ -31,7 +31,7 @@ from tchi_web.core import (
     VecLike,
     feasible_forces,
     forward_kinematics,
-    map_force,
+    map_force_floats,
 )
 from tchi_web.haptics.anatomy import Anatomy
 from tchi_web.haptics.objects import (
@@ -112,9 +112,10 @@ class Scene:
         return out
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
+@dataclass(slots=True, kw_only=True)
 class HapticStep:
-    """One tick of the pipeline (SI units).
+    """One tick of the pipeline (SI units). Not frozen: a frozen dataclass costs the servo
+    tick a microsecond to build; treat it as read-only.
 
     Attributes:
         t: time, s. position: the fingertip, m.
@@ -184,10 +185,13 @@ class HapticPipeline:
         return self.map(t, x, desired, deepest, name)
 
     def map(self, t: float, x: Vec, desired: Vec, deepest: Contact | None, name: str) -> HapticStep:
-        """The feasibility filter: `map_force` of ``desired`` with the scene's strategy."""
+        """The feasibility filter: `map_force` of ``desired`` with the scene's strategy (on
+        floats: `map_force_floats`)."""
         limits = self.scene.limits
         try:
-            mapped = map_force(self.scene.geometry, x, desired, limits, self.scene.strategy)
+            rendered, tensions, _, saturated, feasible = map_force_floats(
+                self.scene.geometry, *x, *desired, limits.t_min, limits.t_max, self.scene.strategy
+            )
         except SingularPoseError:  # on the base plane nothing can be rendered: keep cables taut
             return HapticStep(
                 t=t,
@@ -200,21 +204,19 @@ class HapticPipeline:
                 in_contact=deepest is not None,
                 saturated=(1, 2, 3),
             )
-        r = mapped.force.tolist()
-        tensions = mapped.tensions.tolist()
         return HapticStep(
             t=t,
             position=x,
             proxy=x if deepest is None else deepest.proxy,
             desired=desired,
-            rendered=(r[0], r[1], r[2]),
-            tensions=(tensions[0], tensions[1], tensions[2]),
-            feasible=mapped.feasible,
+            rendered=rendered,
+            tensions=tensions,
+            feasible=feasible,
             in_contact=deepest is not None,
             depth=0.0 if deepest is None else deepest.depth,
             object=name if deepest is not None else "",
             layer="" if deepest is None else deepest.layer,
-            saturated=mapped.saturated,
+            saturated=saturated,
         )
 
 
@@ -269,6 +271,9 @@ def load_scene(path: str | Path) -> Scene:
         damping=rendering.number("damping", d.damping, low=0.0, high=1e3),
         max_force=rendering.number("max_force", d.max_force, positive=True, high=1e3),
         shading=rendering.flag("shading", d.shading),
+        crease_angle_deg=rendering.number(
+            "crease_angle_deg", d.crease_angle_deg, low=0.0, high=180.0
+        ),
         friction=parse_friction(rendering, d.friction),
     )
     rendering.done()
