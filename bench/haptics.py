@@ -59,6 +59,21 @@ def run(pipeline: HapticPipeline, t: np.ndarray, positions: np.ndarray):
     return touching, feasible, depth, contact_us / 1e3, step_us / 1e3
 
 
+def floor_us(n: int, busy_us: float) -> np.ndarray:
+    """The machine's floor: ``n`` timed spins of ``busy_us`` each (µs taken), with no work, as
+    the session is run: what the OS and a virtual CPU's host add by themselves."""
+    clock = time.perf_counter_ns
+    out = np.empty(n)
+    busy = int(busy_us * 1e3)
+    with realtime_section():
+        for i in range(n):
+            t0 = clock()
+            while clock() - t0 < busy:
+                pass
+            out[i] = clock() - t0
+    return out / 1e3
+
+
 def figures(us: np.ndarray) -> str:
     return (
         f"median {np.median(us):.1f} µs, p99 {np.percentile(us, 99):.1f} µs, max {us.max():.0f} µs"
@@ -175,6 +190,12 @@ def main() -> None:
     print(f"  every tick ({len(t)}): {figures(contact_us)}")
     print(f"pipeline step (contact, map_force, record), in contact: {figures(step_us[contact])}")
     print(f"  every tick: {figures(step_us)} (targets: p99 < 100 µs, no tick > 300 µs)")
+    floor = floor_us(len(t), float(np.median(step_us)))
+    print(
+        f"  ticks over 300 µs: {int(np.sum(step_us > 300))} of {len(t)}; the machine's floor "
+        f"(as many timed {np.median(step_us):.1f} µs spins with no work): "
+        f"{int(np.sum(floor > 300))} over 300 µs, max {floor.max():.0f} µs"
+    )
 
     touching = np.flatnonzero(contact)
     pick = touching[np.linspace(0, len(touching) - 1, args.baseline_points).astype(int)]
