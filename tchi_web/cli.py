@@ -414,6 +414,13 @@ def _run_parser(sub: argparse._SubParsersAction) -> None:
         help="haptic playback: lead the finger along a recording's path (position mode); the "
         "stretches the cables cannot render are listed",
     )
+    p.add_argument(
+        "--fault-limit",
+        type=int,
+        default=5,
+        help="more device faults than this within 10 s end the run, exit 4 (default 5; each "
+        "fault before that is recovered from: ENABLE, then the force ramps in again)",
+    )
     p.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     p.set_defaults(run=_run)
 
@@ -507,6 +514,8 @@ def _run(args: argparse.Namespace) -> int:
         )
     if lead is not None:
         target = lead(0.0)
+    if args.fault_limit < 0:
+        raise UsageError("tchi-web run: --fault-limit must be >= 0")
     loop = ServoLoop(
         device,
         scene,
@@ -515,6 +524,7 @@ def _run(args: argparse.Namespace) -> int:
         target=target,
         recorder=recorder,
         path=lead,
+        fault_limit=args.fault_limit,
     )
     unrendered: list[tuple[float, float]] = []
     if lead is not None:  # note the stretches the feasibility filter could not render
@@ -552,6 +562,11 @@ def _run(args: argparse.Namespace) -> int:
         read_recording(recorder.path).to_csv(csv_out)
         os.unlink(recorder.path)
     summary = stats.as_dict()
+    describe = getattr(device, "describe", None)
+    if describe is not None:
+        print(f"device {describe()}")
+        info = getattr(device, "info", None)
+        summary["device"] = None if info is None else dataclasses.asdict(info)
     if lead is not None:
         total = sum(b - a for a, b in unrendered)
         listed = ", ".join(f"{a:.3f}-{b:.3f} s" for a, b in unrendered[:10])
@@ -564,10 +579,14 @@ def _run(args: argparse.Namespace) -> int:
     print(
         f"{stats.ticks} ticks in {stats.duration_s:.3f} s: {stats.rate_hz:.1f} Hz, jitter p50 "
         f"{stats.jitter_p50_ms:.3f} ms, p99 {stats.jitter_p99_ms:.3f} ms, {stats.missed} missed,"
-        f" {stats.over_2ms} periods over 2 ms, {stats.stale} stale samples"
+        f" {stats.over_2ms} periods over 2 ms, {stats.stale} stale samples, "
+        f"{stats.recoveries} recoveries from device faults"
     )
     if args.json:
         print(json.dumps(summary))
+    if stats.gave_up:
+        print(f"tchi-web run: {stats.message}; cables commanded to t_min", file=sys.stderr)
+        return 4
     if stats.link_lost:
         print(
             f"tchi-web run: device link lost ({stats.message}); cables commanded to t_min",
@@ -575,6 +594,53 @@ def _run(args: argparse.Namespace) -> int:
         )
         return 3
     return 0
+
+
+def _conformance_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "conformance",
+        help="run the protocol v1.1 conformance checklist against a device",
+        description="Drive a device with raw protocol frames and check, item by item, what "
+        "docs/protocol.md requires of it: samples, DEVICE_INFO, ENABLE, commands, clamping "
+        "and SATURATED in float32, BAD_COMMAND, the sequence window, DISABLE, the watchdog "
+        "and garbage. Exit 0 when every item passes, 1 when one fails.",
+    )
+    p.add_argument("--device", required=True, help="udp://HOST:PORT or serial://PATH")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(run=_conformance)
+
+
+def _conformance(args: argparse.Namespace) -> int:
+    from tchi_web.devices.conformance import run_checks
+    from tchi_web.devices.registry import DeviceError, connect_transport
+
+    try:
+        transport = connect_transport(args.device)
+    except DeviceError as exc:
+        raise UsageError(f"tchi-web conformance: --device: {exc}") from None
+    try:
+        results = run_checks(transport)
+    finally:
+        transport.close()
+    failed = [r for r in results if not r.passed]
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "device": args.device,
+                    "passed": not failed,
+                    "checks": [dataclasses.asdict(r) for r in results],
+                }
+            )
+        )
+    else:
+        for r in results:
+            print(f"{'PASS' if r.passed else 'FAIL'}  {r.name}: {r.detail}")
+        print(
+            f"{len(results) - len(failed)} of {len(results)} checks passed"
+            + (f"; failed: {', '.join(r.name for r in failed)}" if failed else "")
+        )
+    return 1 if failed else 0
 
 
 def _emulate_parser(sub: argparse._SubParsersAction) -> None:
@@ -961,6 +1027,7 @@ def _export(args: argparse.Namespace) -> int:
 _COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _solve_parser,
     _inspect_parser,
+    _conformance_parser,
     _simulate_parser,
     _run_parser,
     _emulate_parser,

@@ -218,3 +218,61 @@ def test_inscribed_ball_is_the_largest():
     assert fs.inscribed_radius == pytest.approx(res.x[3], rel=1e-9)
     # The set's centre is one of the (many) centres of a largest ball.
     assert np.min(-(eq[:, :3] @ fs.centre + eq[:, 3])) == pytest.approx(res.x[3], rel=1e-9)
+
+
+def test_nearest_is_exact_where_a_is_badly_conditioned():
+    """The issue's example: 2.6 µm off the base plane (cond(A) = 1.7e6). The old solve on
+    A^T A took the first active set that passed a fixed KKT tolerance: (8.573, 16.6, 5.609) N,
+    residual 2.794e-5 N. Bounded least squares gives (16.6, 3.763, 12.990) N, 1.278e-5 N."""
+    p = (-0.9349627898697572, 2.6020864574342013e-06, -1.1715115482395566)
+    f = (16.72216287378834, -9.066071864321006e-05, 23.05504442510088)
+    mapped = map_force(PAPER, p, f, LIMITS, "nearest")
+    np.testing.assert_allclose(mapped.tensions, [16.6, 3.7633739, 12.99018491], rtol=1e-7)
+    assert mapped.error == pytest.approx(1.278019981548e-05, rel=1e-9)
+
+
+near_plane = st.tuples(
+    st.floats(-1.5, 0.5), st.floats(1.01e-6, 1e-5), st.floats(-1.5, 0.5)
+)  # within 10 µm of the base plane (under 1 µm it is singular)
+along_edge = st.tuples(st.floats(2.0, 50.0), st.floats(1e-3, 0.05), st.sampled_from([0, 1, 2]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    pose=st.one_of(near_plane, along_edge),
+    tensions=st.tuples(*[st.floats(0.0, 20.0)] * 3),
+)
+def test_nearest_matches_bounded_least_squares_at_any_condition_number(pose, tensions):
+    """Poses within 10 µm of the base plane, or far out along a base edge (cond(A) up to about
+    1e8), and forces A t just outside the box (t in 0-20 N, the box 0.22-16.6 N), where a
+    wrong active set passes a loose KKT test: the residual is bvls's (scipy) within 1e-9 N
+    relative, the tensions in the box. (The old solve on A^T A failed 1-2% of such cases.)"""
+    if len(pose) == 3 and isinstance(pose[2], int):  # along an edge: far out past B1, B2 or B3
+        far, y, edge = pose
+        b = PAPER.base_points
+        start, end = [(b[0], b[1]), (b[1], b[2]), (b[0], b[2])][edge]
+        p = start + far * (end - start)
+        p = (float(p[0]), y, float(p[2]))
+    else:
+        p = pose
+    A = statics_jacobian(PAPER, p)
+    cond = np.linalg.cond(A)
+    assume(cond < 1e9)
+    force = A @ np.asarray(tensions)
+    mapped = map_force(PAPER, p, force, LIMITS, "nearest")
+    assert np.all(mapped.tensions >= LIMITS.t_min) and np.all(mapped.tensions <= LIMITS.t_max)
+    ref = lsq_linear(
+        A, np.asarray(force), bounds=(LIMITS.t_min, LIMITS.t_max), method="bvls", tol=1e-15
+    )
+    ours = np.linalg.norm(A @ mapped.tensions - force)
+    best = np.linalg.norm(A @ ref.x - force)
+    assert ours <= best + 1e-9 * (1.0 + np.linalg.norm(force)), (p, cond, ours, best)
+
+
+def test_forward_kinematics_takes_lists_of_poses_like_inverse_kinematics():
+    from tchi_web import inverse_kinematics
+
+    points = [[-0.3, 0.4, -0.3], [-0.2, 0.5, -0.4]]
+    lengths = inverse_kinematics(PAPER, points)
+    np.testing.assert_allclose(forward_kinematics(PAPER, lengths.tolist()), points, atol=1e-12)
+    assert forward_kinematics(PAPER, lengths).shape == (2, 3)

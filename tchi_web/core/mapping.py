@@ -7,8 +7,10 @@ strategy picks a renderable force instead:
 ``"nearest"``
     The exact minimiser of |A t - f| over the tension box (a bounded least-squares problem in
     three unknowns). Solved by enumerating the active sets (free / at t_min / at t_max per
-    cable) and accepting the one that satisfies the KKT conditions; since A is invertible off
-    the base plane, the problem is strictly convex and that point is the unique optimum.
+    cable), each on A's own columns; since A is invertible off the base plane, the problem is
+    strictly convex and the set meeting the KKT conditions is the unique optimum. When A is
+    badly conditioned (|det A| under `WELL_CONDITIONED_DET`) every set is solved and the
+    smallest residual is taken, so the answer is exact at any condition number.
 ``"clamp"``
     t = clip(A^-1 f, t_min, t_max). Cheap, but it can turn the force's direction a lot.
 ``"scale"``
@@ -86,42 +88,67 @@ _PATTERNS = sorted(
     (p for p in itertools.product((-1, 0, 1), repeat=3) if p.count(-1) < 3),
     key=lambda p: -p.count(-1),
 )
-_OTHERS = ((1, 2), (0, 2), (0, 1))
+WELL_CONDITIONED_DET = 1e-3
+"""|det A| (A's columns are unit vectors, so |det A| <= 1) above which the nearest strategy
+trusts the first active set that meets the KKT conditions; below it (a pose within a few mm of
+the base plane, or far out along a base edge: cond(A) over about 1e3) every active set is
+solved and the smallest residual wins."""
 
 
-def _candidate(G, b, pattern, lo, hi, tol):
-    """Minimiser of phi over the face ``pattern`` of the box, or None if it leaves the box."""
+def _candidate(u, f, pattern, lo, hi, tol):
+    """Least-squares tensions with the cables of ``pattern`` at their bounds, or None if a free
+    one leaves the box. Solved on A's columns (modified Gram-Schmidt), not on A^T A, so the
+    answer keeps its accuracy when A is badly conditioned."""
     bounds = (lo, hi)
     t = [bounds[s] if s >= 0 else 0.0 for s in pattern]
+    cols = ((u[0], u[1], u[2]), (u[3], u[4], u[5]), (u[6], u[7], u[8]))
+    r = [f[0], f[1], f[2]]  # f minus the fixed cables' force
+    for i in (0, 1, 2):
+        if pattern[i] >= 0:
+            c = cols[i]
+            r[0] -= t[i] * c[0]
+            r[1] -= t[i] * c[1]
+            r[2] -= t[i] * c[2]
     free = [i for i in (0, 1, 2) if pattern[i] < 0]
-    if len(free) == 2:
+    if len(free) == 1:
+        a = cols[free[0]]  # a unit vector
+        t[free[0]] = a[0] * r[0] + a[1] * r[1] + a[2] * r[2]
+    elif len(free) == 2:
         i, j = free
-        k = 3 - i - j
-        ri = b[i] - G[i][k] * t[k]
-        rj = b[j] - G[j][k] * t[k]
-        gij = G[i][j]
-        det = 1.0 - gij * gij
-        if det <= 1e-15:
+        q = cols[i]
+        c2 = cols[j]
+        d = q[0] * c2[0] + q[1] * c2[1] + q[2] * c2[2]
+        w = (c2[0] - d * q[0], c2[1] - d * q[1], c2[2] - d * q[2])  # c2 without its q part
+        ww = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+        if ww <= 1e-30:
             return None
-        t[i] = (ri - gij * rj) / det
-        t[j] = (rj - gij * ri) / det
-    elif free:
-        i = free[0]
-        j, k = _OTHERS[i]
-        t[i] = b[i] - G[i][j] * t[j] - G[i][k] * t[k]
+        tj = (w[0] * r[0] + w[1] * r[1] + w[2] * r[2]) / ww
+        ti = q[0] * (r[0] - tj * c2[0]) + q[1] * (r[1] - tj * c2[1]) + q[2] * (r[2] - tj * c2[2])
+        t[i], t[j] = ti, tj
     for i in free:
         if not lo - tol <= t[i] <= hi + tol:
             return None
     return t
 
 
-def _is_kkt(G, b, pattern, t, tol):
-    """KKT conditions of the fixed cables: the gradient must push them against their bound."""
+def _residual(u, f, t):
+    """A t - f, N."""
+    return (
+        u[0] * t[0] + u[3] * t[1] + u[6] * t[2] - f[0],
+        u[1] * t[0] + u[4] * t[1] + u[7] * t[2] - f[1],
+        u[2] * t[0] + u[5] * t[1] + u[8] * t[2] - f[2],
+    )
+
+
+def _is_kkt(u, pattern, residual, tol):
+    """KKT conditions of the fixed cables: the gradient a_i·(A t - f) must push each against its
+    bound (>= 0 at t_min, <= 0 at t_max)."""
+    r = residual
     for i in (0, 1, 2):
         side = pattern[i]
         if side < 0:
             continue
-        grad = G[i][0] * t[0] + G[i][1] * t[1] + G[i][2] * t[2] - b[i]
+        grad = u[3 * i] * r[0] + u[3 * i + 1] * r[1] + u[3 * i + 2] * r[2]
         if (grad < -tol) if side == 0 else (grad > tol):
             return False
     return True
@@ -136,40 +163,41 @@ def _nearest(
 ) -> tuple[float, float, float]:
     """argmin |A t - f| over lo <= t_i <= hi; ``t0`` = A^-1 f lies outside the box.
 
-    ``u`` holds the columns of A (u1, u2, u3) flattened. The objective is
-    phi(t) = 1/2 t^T G t - b^T t with G = A^T A (unit diagonal) and b = A^T f.
+    ``u`` holds the columns of A (u1, u2, u3) flattened. The problem is convex, and strictly
+    so off the base plane; its minimiser is the active set whose least-squares tensions stay
+    in the box and meet the KKT conditions. When A is well conditioned the first such set is
+    it; otherwise rounding can let a wrong set pass, so every set is solved and, among those
+    that pass (or, failing any, those in the box), the smallest residual wins.
     """
-    u1x, u1y, u1z, u2x, u2y, u2z, u3x, u3y, u3z = u
-    g12 = u1x * u2x + u1y * u2y + u1z * u2z
-    g13 = u1x * u3x + u1y * u3y + u1z * u3z
-    g23 = u2x * u3x + u2y * u3y + u2z * u3z
-    G = ((1.0, g12, g13), (g12, 1.0, g23), (g13, g23, 1.0))
-    fx, fy, fz = f
-    b = (
-        u1x * fx + u1y * fy + u1z * fz,
-        u2x * fx + u2y * fy + u2z * fz,
-        u3x * fx + u3y * fy + u3z * fz,
+    tol = 1e-12 * (1.0 + abs(f[0]) + abs(f[1]) + abs(f[2]) + hi)
+    a, b, c = (u[0], u[1], u[2]), (u[3], u[4], u[5]), (u[6], u[7], u[8])
+    det = (
+        a[0] * (b[1] * c[2] - b[2] * c[1])
+        - a[1] * (b[0] * c[2] - b[2] * c[0])
+        + a[2] * (b[0] * c[1] - b[1] * c[0])
     )
-    tol = 1e-12 * (1.0 + abs(b[0]) + abs(b[1]) + abs(b[2]) + hi)
-
-    # First guess: the violated cables held at the bound they cross.
-    guess = tuple(0 if ti < lo else 1 if ti > hi else -1 for ti in t0)
-    t = _candidate(G, b, guess, lo, hi, tol)
-    if t is not None and _is_kkt(G, b, guess, t, tol):
-        return t[0], t[1], t[2]
-    best, best_phi = None, math.inf
+    if abs(det) > WELL_CONDITIONED_DET:
+        # First guess: the violated cables held at the bound they cross.
+        guess = tuple(0 if ti < lo else 1 if ti > hi else -1 for ti in t0)
+        for pattern in (guess, *_PATTERNS):
+            t = _candidate(u, f, pattern, lo, hi, tol)
+            if t is not None and _is_kkt(u, pattern, _residual(u, f, t), tol):
+                return t[0], t[1], t[2]
+    best, best_kkt, best_any = None, math.inf, math.inf
+    fallback = None
     for pattern in _PATTERNS:
-        t = _candidate(G, b, pattern, lo, hi, tol)
+        t = _candidate(u, f, pattern, lo, hi, tol)
         if t is None:
             continue
-        if _is_kkt(G, b, pattern, t, tol):
-            return t[0], t[1], t[2]
-        gt = [G[i][0] * t[0] + G[i][1] * t[1] + G[i][2] * t[2] for i in (0, 1, 2)]
-        phi = 0.5 * (gt[0] * t[0] + gt[1] * t[1] + gt[2] * t[2]) - (
-            b[0] * t[0] + b[1] * t[1] + b[2] * t[2]
-        )
-        if phi < best_phi:
-            best, best_phi = t, phi
+        r = _residual(u, f, t)
+        phi = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+        if _is_kkt(u, pattern, r, tol * (1.0 + 1.0 / max(abs(det), 1e-300))):
+            if phi < best_kkt:
+                best, best_kkt = t, phi
+        elif phi < best_any:
+            fallback, best_any = t, phi
+    if best is None or (fallback is not None and best_any < best_kkt):
+        best = fallback
     assert best is not None  # the eight vertices are always candidates
     return best[0], best[1], best[2]
 

@@ -238,7 +238,10 @@ def forward_kinematics(geometry: Geometry, lengths: np.ndarray | Sequence[float]
             the message says by how much they miss (m). Rounding noise within a relative
             1e-12 of L2² is accepted and gives y = 0.
     """
-    if isinstance(lengths, (tuple, list)) or getattr(lengths, "ndim", 0) == 1:
+    if getattr(lengths, "ndim", None) == 1 or (
+        isinstance(lengths, (tuple, list))
+        and not any(isinstance(v, (tuple, list)) for v in lengths)
+    ):
         return np.array(_forward_kinematics_1(geometry, lengths))
     L = np.asarray(lengths, dtype=float)
     if L.shape[-1:] != (3,):

@@ -183,6 +183,9 @@ class HapticDevice(ABC):
     def status(self) -> DeviceStatus:
         """Link and fault state."""
 
+    def enable(self) -> None:  # noqa: B027 - only devices that fault need it
+        """Clear the device's faults and accept commands again (the loop's recovery)."""
+
     def advance(self, dt: float) -> None:  # noqa: B027 - only simulated devices have time
         """Let a simulated device's world move on by dt, s (no-op for real devices)."""
 

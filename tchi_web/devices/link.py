@@ -1,15 +1,19 @@
-"""The live driver (host side of protocol v1) over UDP or a serial line, and the device emulator.
+"""The live driver (host side of protocol v1.1) over UDP or a serial line, and the device emulator.
 
-`LinkDevice` talks to firmware: it enables the device, reads the newest SAMPLE each servo tick
-(counting lost, late, duplicated, reordered and corrupt frames), sends a COMMAND every tick, and
-reports the link lost when no valid sample has come for ``lost_after_s`` (40 ms; the servo loop
-already commands t_min after 3 ms without a fresh sample).
+`LinkDevice` talks to firmware: it enables the device, checks the hardware record the device
+answers with (DEVICE_INFO) against the scene and adopts what the scene leaves open, reads the
+newest SAMPLE each servo tick (counting lost, late, duplicated, reordered and corrupt frames),
+sends a COMMAND every tick, and reports the link lost when no valid sample has come for
+``lost_after_s`` (40 ms; the servo loop already commands t_min after 3 ms without a fresh
+sample). `enable` starts a new session after a fault (the servo loop's recovery).
 
 `DeviceEmulator` is what firmware would do, as a separate process (``tchi-web emulate``): it
 integrates `FingerPhysics` at 1 kHz, answers every tick with encoder counts and the tensions it
-applies (commands clamped to its own limits), and runs a watchdog: no valid command for 20 ms
-drops every cable to t_min and raises the WATCHDOG fault until the host sends ENABLE. Garbage
-input is counted and ignored.
+applies (commands clamped to its own limits, compared in float32), starts a session on every
+ENABLE (faults cleared, the sequence window restarted, DEVICE_INFO sent), and runs a watchdog:
+no valid command for 20 ms drops every cable to t_min and raises the WATCHDOG fault until the
+host sends ENABLE. Garbage input is counted and ignored. ``docs/protocol.md`` is the contract
+both follow.
 """
 
 from __future__ import annotations
@@ -18,12 +22,14 @@ import contextlib
 import math
 import os
 import socket
+import struct
 import threading
 import time
 import tty
+from dataclasses import replace
 from typing import Any
 
-from tchi_web.core import Geometry, HardwareSpec, TensionLimits, VecLike
+from tchi_web.core import Geometry, HardwareSpec, ParameterError, TensionLimits, VecLike
 from tchi_web.devices.device import (
     DeviceSample,
     DeviceStatus,
@@ -32,7 +38,10 @@ from tchi_web.devices.device import (
     tchi_specs,
 )
 from tchi_web.devices.protocol import (
+    COMMAND_PAYLOAD,
     Command,
+    CommandMode,
+    DeviceInfo,
     Fault,
     Frame,
     FrameError,
@@ -54,6 +63,7 @@ __all__ = [
     "LinkDevice",
     "SerialTransport",
     "UdpTransport",
+    "adopt_device_info",
     "open_pty",
 ]
 
@@ -65,8 +75,101 @@ LATE_AFTER_US = 5000
 """A sample arriving this much later (µs) than the fastest one's clock offset counts as late."""
 
 
+INFO_WAIT_S = 0.1
+"""After the first sample, the host waits this long (s) for DEVICE_INFO; none is a v1.0 device."""
+
+
 def _now_us() -> int:
     return time.monotonic_ns() // 1000
+
+
+def _f32(value: float) -> float:
+    """``value`` rounded to float32, as it travels on the wire."""
+    return struct.unpack("<f", struct.pack("<f", value))[0]
+
+
+def adopt_device_info(
+    info: DeviceInfo,
+    hardware: HardwareSpec,
+    limits: TensionLimits,
+    explicit: frozenset[str],
+    uri: str = "the device",
+) -> tuple[HardwareSpec, TensionLimits, list[str]]:
+    """Check a device's hardware record against a scene's and fill in what the scene left open.
+
+    Args:
+        info: the device's DEVICE_INFO.
+        hardware, limits: the scene's.
+        explicit: the ``hardware.*`` and ``limits.*`` keys the scene file sets (`Scene.explicit`).
+
+    Returns:
+        The hardware and limits to drive the device with, and the names of the fields adopted
+        from the device.
+
+    Raises:
+        DeviceError: one line naming the field, the device's value and the scene's, when a key
+            the scene sets disagrees with the device (beyond float32 rounding), or the scene's
+            tension limits lie outside the device's own clamp.
+    """
+
+    def refuse(field: str, device: object, scene: object) -> DeviceError:
+        return DeviceError(
+            f"{uri}: the device's {field} is {device}, the scene's is {scene}: fix the scene's "
+            f"[{field.split('.')[0]}] or the device"
+        )
+
+    def close(a: float, b: float) -> bool:
+        return abs(a - b) <= 1e-6 * max(abs(a), abs(b), 1e-3)
+
+    fields: dict[str, object] = {}
+    adopted: list[str] = []
+    home = tuple(float(v) for v in info.home_lengths_m)
+    if "hardware.home_lengths_m" in explicit:
+        if not all(close(a, b) for a, b in zip(home, hardware.home_lengths_m, strict=True)):
+            raise refuse("hardware.home_lengths_m", home, hardware.home_lengths_m)
+    elif not all(close(a, b) for a, b in zip(home, hardware.home_lengths_m, strict=True)):
+        fields["home_lengths_m"] = home
+        adopted.append("home_lengths_m")
+    if info.counts_per_turn != hardware.counts_per_turn:
+        if explicit & {"hardware.encoder_lines", "hardware.quadrature"}:
+            raise refuse("hardware counts per turn", info.counts_per_turn, hardware.counts_per_turn)
+        fields.update(encoder_lines=int(info.counts_per_turn), quadrature=1)
+        adopted.append("counts_per_turn")
+    for name, value in (("gear_ratio", info.gear_ratio), ("pulley_radius_m", info.pulley_radius_m)):
+        ours = getattr(hardware, name)
+        if not close(value, ours):
+            if f"hardware.{name}" in explicit:
+                raise refuse(f"hardware.{name}", value, ours)
+            fields[name] = float(value)
+            adopted.append(name)
+    try:
+        hardware = replace(hardware, **fields) if fields else hardware
+    except ParameterError as exc:
+        raise DeviceError(f"{uri}: the device's hardware record is not usable ({exc})") from None
+    t_min, t_max = limits.t_min, limits.t_max
+    if _f32(t_min) < _f32(info.t_min):
+        if "limits.t_min" in explicit or "hardware.t_min" in explicit:
+            raise refuse("limits.t_min (the device clamps below it)", info.t_min, t_min)
+        t_min = info.t_min
+        adopted.append("t_min")
+    if _f32(t_max) > _f32(info.t_max):
+        if "limits.t_max" in explicit:
+            raise refuse("limits.t_max (the device clamps above it)", info.t_max, t_max)
+        t_max = info.t_max
+        adopted.append("t_max")
+    try:
+        limits = (
+            TensionLimits(t_min=t_min, t_max=t_max)
+            if (t_min, t_max)
+            != (
+                limits.t_min,
+                limits.t_max,
+            )
+            else limits
+        )
+    except ParameterError as exc:
+        raise DeviceError(f"{uri}: the device's tension limits are not usable ({exc})") from None
+    return hardware, limits, adopted
 
 
 def _check_udp(uri: DeviceURI) -> None:
@@ -236,12 +339,16 @@ def open_pty() -> tuple[int, str]:
 
 
 class LinkDevice(HapticDevice):
-    """The live driver: a TCHI behind protocol v1 on a transport.
+    """The live driver: a TCHI behind protocol v1.1 (or v1.0) on a transport.
 
     Args:
         transport: any registered `Transport` (`UdpTransport`, `SerialTransport`, ...).
         uri: for messages.
         lost_after_s: no valid sample for this long means the link is lost.
+        explicit: the scene's ``hardware.*``/``limits.*`` keys (`Scene.explicit`): the device's
+            DEVICE_INFO must match them and fills in the rest (`adopt_device_info`).
+        on_adopt: called with the adopted hardware and limits when DEVICE_INFO changed them
+            (the servo loop's scene follows).
     """
 
     def __init__(
@@ -254,11 +361,19 @@ class LinkDevice(HapticDevice):
         *,
         rate_hz: float = 1000.0,
         lost_after_s: float = LOST_AFTER_S,
+        explicit: frozenset[str] = frozenset(),
+        on_adopt: Any = None,
     ):
         self.transport, self.uri = transport, uri
         self.geometry, self.hardware, self.limits = geometry, hardware, limits
+        self.rate_hz = rate_hz
         self.specs = tchi_specs(f"TCHI on {uri}", geometry, hardware, limits, rate_hz)
         self.lost_after_s = lost_after_s
+        self.explicit = explicit
+        self.on_adopt = on_adopt
+        self.info: DeviceInfo | None = None
+        self.adopted: list[str] = []
+        self._directions = (1, 1, 1)
         self._metres_per_count = hardware.metres_per_count
         self.tracker = SequenceTracker(stats=transport.stats)
         self._status = DeviceStatus(stats=transport.stats)
@@ -272,6 +387,8 @@ class LinkDevice(HapticDevice):
         self.transport.send(encode(type_, self._seq, _now_us(), payload))
 
     def open(self, timeout_s: float = 2.0) -> None:
+        """ENABLE until the first sample; then up to `INFO_WAIT_S` for DEVICE_INFO, which is
+        checked against the scene (`adopt_device_info`: a mismatch raises `DeviceError`)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             self._send(MessageType.ENABLE)
@@ -279,8 +396,43 @@ class LinkDevice(HapticDevice):
             time.sleep(0.01)
             if self.read() is not None:
                 self._status.link_ok = True
-                return
-        raise DeviceError(f"{self.uri}: no answer from the device within {timeout_s:g} s")
+                break
+        else:
+            raise DeviceError(f"{self.uri}: no answer from the device within {timeout_s:g} s")
+        wait = time.monotonic() + INFO_WAIT_S
+        while self.info is None and time.monotonic() < wait:
+            self.command([self.limits.t_min] * 3)
+            time.sleep(0.005)
+            self.read()
+        if self.info is not None:
+            self._adopt(self.info)
+
+    def _adopt(self, info: DeviceInfo) -> None:
+        hardware, limits, adopted = adopt_device_info(
+            info, self.hardware, self.limits, self.explicit, self.uri
+        )
+        self.adopted = adopted
+        self._directions = info.directions
+        if hardware is not self.hardware or limits is not self.limits:
+            self.hardware, self.limits = hardware, limits
+            self._metres_per_count = hardware.metres_per_count
+            self.specs = tchi_specs(
+                f"TCHI on {self.uri}", self.geometry, hardware, limits, self.rate_hz
+            )
+            if self.on_adopt is not None:
+                self.on_adopt(hardware, limits)
+
+    def describe(self) -> str:
+        """One line on the device: its firmware and protocol, and what was adopted from it."""
+        info = self.info
+        if info is None:
+            return f"{self.uri}: protocol 1.0 (no DEVICE_INFO): the scene's hardware is used"
+        version = ".".join(str(v) for v in info.version)
+        adopted = ", ".join(self.adopted) if self.adopted else "nothing (the scene matches)"
+        return (
+            f"{self.uri}: {info.firmware or 'unnamed firmware'} {version}, protocol "
+            f"1.{info.minor_version}; adopted from the device: {adopted}"
+        )
 
     def close(self) -> None:
         self.command([self.limits.t_min] * 3)
@@ -291,27 +443,47 @@ class LinkDevice(HapticDevice):
         frames = self.transport.receive()
         now = time.monotonic()  # after receiving: a frame's arrival is never before its sending
         for frame in frames:
-            if frame.type != MessageType.SAMPLE:
+            if frame.type not in (MessageType.SAMPLE, MessageType.DEVICE_INFO):
                 continue
             try:
-                sample = Sample.unpack(frame.payload)
+                sample = Sample.unpack(frame.payload) if frame.type == MessageType.SAMPLE else None
+                info = (
+                    DeviceInfo.unpack(frame.payload)
+                    if frame.type == MessageType.DEVICE_INFO
+                    else None
+                )
             except FrameError:
                 self.transport.stats.corrupt += 1
                 continue
-            if not self.tracker.accept(frame.seq):
+            if not self.tracker.accept(frame.seq):  # the device numbers all its frames
                 continue
+            if info is not None:
+                if self.info is not None and info != self.info:
+                    self._adopt(info)
+                self.info = info
+                continue
+            assert sample is not None
             arrival_us = int(now * 1e6)
             offset = arrival_us - frame.timestamp_us
             if self._offset_us is None or offset < self._offset_us:
                 self._offset_us = offset
             if offset - self._offset_us > LATE_AFTER_US:
                 self.transport.stats.late += 1
-            c, h, step = sample.counts, self.hardware.home_lengths_m, self._metres_per_count
+            c, h, step, d = (
+                sample.counts,
+                self.hardware.home_lengths_m,
+                self._metres_per_count,
+                self._directions,
+            )
             self._latest = DeviceSample(
                 t=now,
                 seq=frame.seq,
                 counts=sample.counts,
-                lengths=(h[0] + c[0] * step, h[1] + c[1] * step, h[2] + c[2] * step),
+                lengths=(
+                    h[0] + d[0] * c[0] * step,
+                    h[1] + d[1] * c[1] * step,
+                    h[2] + d[2] * c[2] * step,
+                ),
                 applied=sample.applied,
                 status=sample.status,
                 faults=sample.faults,
@@ -334,7 +506,8 @@ class LinkDevice(HapticDevice):
         self._send(MessageType.COMMAND, Command(values).pack())
 
     def enable(self) -> None:
-        """Clear the device's faults (after a watchdog trip) and accept commands again."""
+        """Start a new session: the device clears its faults (after a watchdog trip), restarts
+        its sequence window and accepts commands again."""
         self._send(MessageType.ENABLE)
 
     @property
@@ -375,38 +548,67 @@ class DeviceEmulator:
         self.tracker = SequenceTracker(stats=transport.stats)
         self.stop_event = threading.Event()
 
+    def info(self) -> DeviceInfo:
+        """This device's DEVICE_INFO: its hardware record and limits."""
+        from tchi_web import __version__
+
+        hw = self.physics.hardware
+        major, minor, patch = ([int(p) for p in __version__.split(".")[:3]] + [0, 0, 0])[:3]
+        return DeviceInfo(
+            home_lengths_m=hw.home_lengths_m,
+            counts_per_turn=hw.counts_per_turn,
+            gear_ratio=hw.gear_ratio,
+            pulley_radius_m=hw.pulley_radius_m,
+            t_min=self.limits.t_min,
+            t_max=self.limits.t_max,
+            watchdog_us=round(self.watchdog_s * 1e6),
+            sample_period_us=round(self.period * 1e6),
+            firmware="tchi-web emulate",
+            version=(major, minor, patch),
+        )
+
+    def _send(self, type_: MessageType, payload: bytes) -> bytes:
+        self.seq += 1
+        data = encode(type_, self.seq, _now_us(), payload)
+        self.transport.send(data)
+        return data
+
     def _handle(self, frame: Frame, now: float) -> None:
-        if frame.type == MessageType.ENABLE:
-            self.enabled, self.faults = True, Fault.NONE
+        if frame.type == MessageType.ENABLE:  # a new session, whatever its sequence number
+            self.enabled, self.faults, self.saturated = True, Fault.NONE, False
             self.last_command = now
-        elif frame.type == MessageType.DISABLE:
-            self.enabled = False
+            self.tracker.restart(frame.seq)
+            self._send(MessageType.DEVICE_INFO, self.info().pack())
+        elif frame.type == MessageType.DISABLE:  # always obeyed: the safe direction
+            self.enabled, self.saturated = False, False
             self.physics.set_tensions([self.limits.t_min] * 3)
         elif frame.type == MessageType.COMMAND:
-            try:
-                command = Command.unpack(frame.payload)
-            except FrameError:
+            if not self.enabled or not self.tracker.accept(frame.seq):
+                return  # disabled, stale or repeated: ignored, and no fault
+            if len(frame.payload) != COMMAND_PAYLOAD.size:
                 self.transport.stats.corrupt += 1
                 return
-            values = command.values
-            if not all(math.isfinite(v) for v in values):
-                self.faults |= Fault.BAD_COMMAND
+            mode, *values = COMMAND_PAYLOAD.unpack(frame.payload)
+            if mode not in (CommandMode.TENSION, CommandMode.CURRENT) or not all(
+                math.isfinite(v) for v in values
+            ):
+                self.faults |= Fault.BAD_COMMAND  # ignored; latched until ENABLE
                 return
-            if self.enabled:
-                if command.mode == 1:  # currents, A
-                    values = tuple(
-                        float(self.physics.hardware.tension_from_current(v)) for v in values
-                    )
-                self.saturated = self.physics.set_tensions(values)
-                self.last_command = now
+            if mode == CommandMode.CURRENT:  # currents, A
+                values = [float(self.physics.hardware.tension_from_current(v)) for v in values]
+            lo, hi = _f32(self.limits.t_min), _f32(self.limits.t_max)  # compared as sent
+            clamped = [min(max(_f32(v), lo), hi) for v in values]
+            self.saturated = any(c != _f32(v) for c, v in zip(clamped, values, strict=True))
+            self.physics.set_tensions(clamped)
+            self.last_command = now
+        # HEARTBEAT keeps a link alive; it does not feed the watchdog
 
     def tick(self, dt: float) -> None:
         now = time.monotonic()
         for frame in self.transport.receive():
-            if self.tracker.accept(frame.seq) or frame.type != MessageType.COMMAND:
-                self._handle(frame, now)
+            self._handle(frame, now)
         if self.enabled and now - self.last_command > self.watchdog_s:
-            self.enabled = False
+            self.enabled, self.saturated = False, False
             self.faults |= Fault.WATCHDOG
             self.physics.set_tensions([self.limits.t_min] * 3)
         self.physics.step(dt)
@@ -420,9 +622,7 @@ class DeviceEmulator:
             status,
             self.faults,
         )
-        self.seq += 1
-        data = encode(MessageType.SAMPLE, self.seq, _now_us(), sample.pack())
-        self.transport.send(data)
+        data = self._send(MessageType.SAMPLE, sample.pack())
         if self._monitor_sock is not None and self.monitor is not None:
             with contextlib.suppress(OSError):
                 self._monitor_sock.sendto(data, self.monitor)

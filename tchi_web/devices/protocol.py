@@ -1,4 +1,4 @@
-"""Wire protocol v1 between tchi-web (the host) and TCHI firmware (the device).
+"""Wire protocol v1.1 between tchi-web (the host) and TCHI firmware (the device).
 
 Every frame, little-endian (see ``docs/protocol.md`` for the firmware author's description)::
 
@@ -15,6 +15,10 @@ Every frame, little-endian (see ``docs/protocol.md`` for the firmware author's d
 On UDP a datagram carries one frame; on a serial line frames follow each other and a receiver
 resynchronises on the magic after a bad frame. Receivers count lost, duplicated, reordered,
 late and corrupt frames (`LinkStats`) and drop all but in-order, intact ones.
+
+v1.1 keeps v1's frames (the header's version byte is the major version, 1) and adds DEVICE_INFO:
+a v1.1 device answers every ENABLE with its hardware record and protocol minor version; a host
+that gets none talks to a v1.0 device. ENABLE starts a session (``docs/protocol.md``).
 """
 
 from __future__ import annotations
@@ -27,11 +31,16 @@ from enum import IntEnum, IntFlag
 from tchi_web.core.errors import ParameterError, TchiError
 
 __all__ = [
+    "COMMAND_PAYLOAD",
+    "DEVICE_INFO_PAYLOAD",
     "HEADER",
     "MAGIC",
+    "MINOR_VERSION",
+    "SAMPLE_PAYLOAD",
     "VERSION",
     "Command",
     "CommandMode",
+    "DeviceInfo",
     "Fault",
     "Frame",
     "FrameError",
@@ -47,6 +56,12 @@ __all__ = [
 
 MAGIC = b"TC"
 VERSION = 1
+"""The header's version byte: the protocol's major version."""
+MINOR_VERSION = 1
+"""The minor version this side speaks (v1.1), carried in DEVICE_INFO."""
+MAX_GAP = 1024
+"""A sequence jump further ahead than this is a restart or a stray frame, not that many lost
+frames: it is counted once in ``jumped`` (so a flood of garbage cannot make ``lost`` absurd)."""
 HEADER = struct.Struct("<2sBBIQH")  # magic, version, type, seq, timestamp_us, payload length
 CRC = struct.Struct("<I")
 MAX_PAYLOAD = 256
@@ -60,6 +75,7 @@ class MessageType(IntEnum):
     ENABLE = 3  # host -> device: clear faults, accept commands
     DISABLE = 4  # host -> device: all cables to t_min, ignore commands
     HEARTBEAT = 5  # both ways: keeps the link alive when nothing else is sent
+    DEVICE_INFO = 6  # device -> host (v1.1): the hardware record, in answer to every ENABLE
 
 
 class CommandMode(IntEnum):
@@ -81,8 +97,89 @@ class Fault(IntFlag):
     BAD_COMMAND = 8  # non-finite or malformed command (ignored)
 
 
-_SAMPLE = struct.Struct("<3i3fIHH")  # counts, applied tensions N, command age µs, status, faults
-_COMMAND = struct.Struct("<B3f")  # mode, three values
+SAMPLE_PAYLOAD = struct.Struct(
+    "<3i3fIHH"
+)  # counts, applied tensions N, command age µs, status, faults
+COMMAND_PAYLOAD = struct.Struct("<B3f")
+"""COMMAND: mode, three values (N or A)."""
+
+
+DEVICE_INFO_PAYLOAD = struct.Struct("<BBHHH3fIf3bBfffII20s")
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceInfo:
+    """Device -> host (v1.1): what the firmware is and the hardware it drives (SI units).
+
+    Attributes:
+        minor_version: the protocol minor version the device speaks (1).
+        firmware: its name (ASCII, at most 20 bytes) and ``version`` (major, minor, patch).
+        home_lengths_m: cable lengths where the encoders read zero, m.
+        counts_per_turn: encoder counts per motor turn (lines x quadrature).
+        gear_ratio: motor turns per pulley turn.
+        directions: per cable +1 when counts grow as the cable pays out, -1 when they fall.
+        pulley_radius_m: m.
+        t_min, t_max: the device's own clamp, N (it compares in float32).
+        watchdog_us: its watchdog period, µs. sample_period_us: its SAMPLE period, µs.
+    """
+
+    home_lengths_m: tuple[float, float, float]
+    counts_per_turn: int
+    gear_ratio: float
+    pulley_radius_m: float
+    t_min: float
+    t_max: float
+    directions: tuple[int, int, int] = (1, 1, 1)
+    watchdog_us: int = 20000
+    sample_period_us: int = 1000
+    firmware: str = ""
+    version: tuple[int, int, int] = (0, 0, 0)
+    minor_version: int = MINOR_VERSION
+
+    def pack(self) -> bytes:
+        return DEVICE_INFO_PAYLOAD.pack(
+            self.minor_version,
+            0,
+            *self.version,
+            *self.home_lengths_m,
+            self.counts_per_turn,
+            self.gear_ratio,
+            *self.directions,
+            0,
+            self.pulley_radius_m,
+            self.t_min,
+            self.t_max,
+            self.watchdog_us,
+            self.sample_period_us,
+            self.firmware.encode("ascii", "replace")[:20],
+        )
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> DeviceInfo:
+        if len(payload) != DEVICE_INFO_PAYLOAD.size:
+            raise FrameError(
+                f"device info payload has {len(payload)} bytes, not {DEVICE_INFO_PAYLOAD.size}"
+            )
+        minor, _, v1, v2, v3, h1, h2, h3, cpt, gear, d1, d2, d3, _, radius, t_min, t_max = (
+            DEVICE_INFO_PAYLOAD.unpack(payload)[:17]
+        )
+        watchdog, period, name = DEVICE_INFO_PAYLOAD.unpack(payload)[17:]
+        if any(d not in (-1, 1) for d in (d1, d2, d3)):
+            raise FrameError(f"device info directions must be +1 or -1, got {(d1, d2, d3)}")
+        return cls(
+            home_lengths_m=(h1, h2, h3),
+            counts_per_turn=cpt,
+            gear_ratio=gear,
+            pulley_radius_m=radius,
+            t_min=t_min,
+            t_max=t_max,
+            directions=(d1, d2, d3),
+            watchdog_us=watchdog,
+            sample_period_us=period,
+            firmware=name.rstrip(b"\0").decode("ascii", "replace"),
+            version=(v1, v2, v3),
+            minor_version=minor,
+        )
 
 
 class FrameError(TchiError):
@@ -111,7 +208,7 @@ class Sample:
     faults: Fault
 
     def pack(self) -> bytes:
-        return _SAMPLE.pack(
+        return SAMPLE_PAYLOAD.pack(
             *self.counts,
             *self.applied,
             min(self.command_age_us, 2**32 - 1),
@@ -121,9 +218,9 @@ class Sample:
 
     @classmethod
     def unpack(cls, payload: bytes) -> Sample:
-        if len(payload) != _SAMPLE.size:
-            raise FrameError(f"sample payload has {len(payload)} bytes, not {_SAMPLE.size}")
-        c1, c2, c3, t1, t2, t3, age, status, faults = _SAMPLE.unpack(payload)
+        if len(payload) != SAMPLE_PAYLOAD.size:
+            raise FrameError(f"sample payload has {len(payload)} bytes, not {SAMPLE_PAYLOAD.size}")
+        c1, c2, c3, t1, t2, t3, age, status, faults = SAMPLE_PAYLOAD.unpack(payload)
         return cls((c1, c2, c3), (t1, t2, t3), age, Status(status), Fault(faults))
 
 
@@ -135,13 +232,15 @@ class Command:
     mode: CommandMode = CommandMode.TENSION
 
     def pack(self) -> bytes:
-        return _COMMAND.pack(int(self.mode), *self.values)
+        return COMMAND_PAYLOAD.pack(int(self.mode), *self.values)
 
     @classmethod
     def unpack(cls, payload: bytes) -> Command:
-        if len(payload) != _COMMAND.size:
-            raise FrameError(f"command payload has {len(payload)} bytes, not {_COMMAND.size}")
-        mode, a, b, c = _COMMAND.unpack(payload)
+        if len(payload) != COMMAND_PAYLOAD.size:
+            raise FrameError(
+                f"command payload has {len(payload)} bytes, not {COMMAND_PAYLOAD.size}"
+            )
+        mode, a, b, c = COMMAND_PAYLOAD.unpack(payload)
         if mode not in (0, 1):
             raise FrameError(f"unknown command mode {mode}")
         return cls((a, b, c), CommandMode(mode))
@@ -227,11 +326,14 @@ class LinkStats:
     """Counters of one receiving end."""
 
     received: int = 0
+    """Frames accepted (in order, intact): not datagrams or bytes."""
     lost: int = 0
     duplicated: int = 0
     reordered: int = 0
     late: int = 0
     corrupt: int = 0
+    jumped: int = 0
+    """Sequence jumps of more than `MAX_GAP` (a restarted sender, a stray frame)."""
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -241,15 +343,22 @@ class LinkStats:
 class SequenceTracker:
     """Classifies incoming sequence numbers; only newer frames are accepted.
 
-    A gap counts the skipped numbers as lost; one of them arriving afterwards is reordered
-    (late) and no longer lost; a number seen before is a duplicate. The last 256 numbers are
-    remembered.
+    A gap counts the skipped numbers as lost (a jump past `MAX_GAP` counts once as ``jumped``
+    instead); one of them arriving afterwards is reordered (late) and no longer lost; a number
+    seen before is a duplicate. The last 256 numbers are remembered.
     """
 
     stats: LinkStats = field(default_factory=LinkStats)
     last: int | None = None
     _seen: set[int] = field(default_factory=set)
     _missing: set[int] = field(default_factory=set)
+
+    def restart(self, seq: int | None = None) -> None:
+        """Forget the window: the next frame is accepted whatever its number (or, given
+        ``seq``, any frame newer than it). A device does this on ENABLE."""
+        self.last = seq
+        self._seen = set() if seq is None else {seq}
+        self._missing = set()
 
     def accept(self, seq: int) -> bool:
         s = self.stats
@@ -265,9 +374,13 @@ class SequenceTracker:
                     s.lost -= 1
                 self._seen.add(seq)
                 return False
-            gap = min(delta - 1, 256)
-            s.lost += delta - 1
-            self._missing.update((self.last + k) & 0xFFFFFFFF for k in range(1, gap + 1))
+            if delta > MAX_GAP:
+                s.jumped += 1
+                self._missing.clear()
+            else:
+                s.lost += delta - 1
+                gap = min(delta - 1, 256)
+                self._missing.update((self.last + k) & 0xFFFFFFFF for k in range(1, gap + 1))
         s.received += 1
         self.last = seq
         self._seen.add(seq)

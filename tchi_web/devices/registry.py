@@ -34,6 +34,7 @@ __all__ = [
     "DeviceURI",
     "Transport",
     "TransportClass",
+    "connect_transport",
     "extension_modules",
     "listen_transport",
     "open_device",
@@ -213,6 +214,9 @@ def register_transport(
         def open_link(uri: DeviceURI, scene: Scene, rate_hz: float) -> HapticDevice:
             from tchi_web.devices.link import LinkDevice
 
+            def adopt(hardware, limits) -> None:  # the device's own record fills the gaps
+                scene.hardware, scene.limits = hardware, limits
+
             return LinkDevice(
                 transport.connect(uri),
                 uri.text,
@@ -220,6 +224,8 @@ def register_transport(
                 scene.hardware,
                 scene.limits,
                 rate_hz=rate_hz,
+                explicit=scene.explicit,
+                on_adopt=adopt,
             )
 
         _add(
@@ -287,6 +293,16 @@ def open_device(text: str, scene: Scene, *, rate_hz: float = 1000.0) -> HapticDe
     """The device behind a URI, for a scene (unopened: the servo loop opens it)."""
     uri = parse_device_uri(text)
     return _SCHEMES[uri.scheme].open(uri, scene, rate_hz)
+
+
+def connect_transport(text: str) -> Transport:
+    """The host side of a transport URI, raw frames only (``tchi-web conformance``)."""
+    uri = parse_device_uri(text)
+    transport = _SCHEMES[uri.scheme].transport
+    if transport is None:
+        connectable = ", ".join(s.example for s in _SCHEMES.values() if s.transport)
+        raise uri.fail(f"no frames to talk on {uri.scheme}: use {connectable}")
+    return transport.connect(uri)
 
 
 def listen_transport(text: str) -> tuple[Transport, str]:

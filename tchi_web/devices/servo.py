@@ -59,6 +59,14 @@ RAMP_S = 0.5
 """Forces ramp in over this long (s) at start and after a fault."""
 RAMP_BELOW_N = 1.0
 """The ramp starts only once the unramped contact force is below this (N)."""
+RECOVERY_BACKOFF_S = (0.0, 0.02, 0.04, 0.08, 0.16)
+"""After a device fault the loop sends ENABLE at these delays (s) from the fault, each try
+waiting for the device to answer healthy; after the last one a further 0.32 s without recovery
+ends the run (`LoopStats.gave_up`)."""
+GIVE_UP_AFTER_S = 0.32
+FAULT_LIMIT = 5
+"""More faults than this within `FAULT_WINDOW_S` end the run: the device keeps faulting."""
+FAULT_WINDOW_S = 10.0
 
 
 def _rounded(digits: int) -> dict[str, Any]:
@@ -82,7 +90,15 @@ class LoopStats:
     link: dict[str, int] = field(default_factory=dict)
     duration_s: float = field(default=0.0, metadata=_rounded(4))
     message: str = ""
+    """Why the run ended early (a lost link, a device that keeps faulting); "" otherwise."""
     priority: str = ""
+    """"SCHED_FIFO" when the loop's thread got real-time priority, else "normal"."""
+    recoveries: int = 0
+    """Device faults the loop recovered from (ENABLE sent, the device healthy again, the force
+    ramped in)."""
+    gave_up: bool = False
+    """The device kept faulting (more than `FAULT_LIMIT` in `FAULT_WINDOW_S`) or did not recover
+    after the last ENABLE: the run ended with the cables at t_min."""
 
     def as_dict(self) -> dict[str, Any]:
         """Every field, floats rounded to the digits their metadata gives."""
@@ -98,6 +114,48 @@ class LoopStats:
                 )
             out[f.name] = value
         return out
+
+
+class Recovery:
+    """When to send ENABLE after a device fault, and when to give up (see `RECOVERY_BACKOFF_S`,
+    `FAULT_LIMIT`). Times are the loop's clock, s."""
+
+    def __init__(self, limit: int = FAULT_LIMIT, window_s: float = FAULT_WINDOW_S):
+        self.limit, self.window_s = limit, window_s
+        self.faults: list[float] = []
+        self.since: float | None = None
+        self.tries = 0
+        self.recoveries = 0
+        self.reason = ""
+
+    def fault(self, now: float) -> bool:
+        """A tick with a fault: True when ENABLE is due now. Sets `reason` to give up."""
+        if self.since is None:
+            self.since, self.tries = now, 0
+            self.faults = [t for t in self.faults if now - t <= self.window_s] + [now]
+            if len(self.faults) > self.limit:
+                self.reason = (
+                    f"{len(self.faults)} device faults within {self.window_s:g} s (more than "
+                    f"{self.limit})"
+                )
+                return False
+        elapsed = now - self.since
+        if self.tries < len(RECOVERY_BACKOFF_S):
+            if elapsed >= RECOVERY_BACKOFF_S[self.tries]:
+                self.tries += 1
+                return True
+            return False
+        if elapsed >= RECOVERY_BACKOFF_S[-1] + GIVE_UP_AFTER_S:
+            self.reason = (
+                f"the device did not recover after {self.tries} ENABLEs in {1e3 * elapsed:.0f} ms"
+            )
+        return False
+
+    def healthy(self) -> None:
+        """A tick with no fault: a fault before it has been recovered from."""
+        if self.since is not None:
+            self.since = None
+            self.recoveries += 1
 
 
 class ServoLoop:
@@ -119,6 +177,9 @@ class ServoLoop:
         path: a target that moves: t (s since the start) -> position (m), set every tick
             (haptic playback of a recorded path in position mode; a simulated hand is led
             along it too).
+        fault_limit, fault_window_s: more device faults than ``fault_limit`` within
+            ``fault_window_s`` (s) end the run (`Recovery`); each fault before that is
+            recovered from: ENABLE with backoff, then the force ramps in again.
     """
 
     def __init__(
@@ -138,6 +199,8 @@ class ServoLoop:
         realtime: bool = True,
         periods: PeriodRing | None = None,
         path: Callable[[float], VecLike] | None = None,
+        fault_limit: int = FAULT_LIMIT,
+        fault_window_s: float = FAULT_WINDOW_S,
     ):
         if mode not in MODES:
             raise ParameterError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -167,6 +230,7 @@ class ServoLoop:
         self.after_tick: Callable[[ServoLoop], None] | None = None  # e.g. publish the state
         self._pending_regions: tuple[Region, ...] | None = None
         self._spin_s = spin_margin_s("normal")
+        self.recovery = Recovery(fault_limit, fault_window_s)
 
     @property
     def safe_tensions(self) -> tuple[float, float, float]:
@@ -261,7 +325,7 @@ class ServoLoop:
                         stats.missed += 1
                         if self.realtime and clock() > deadline + self.period:
                             deadline = clock()  # do not try to catch up a backlog
-                    if stats.link_lost:
+                    if stats.link_lost or stats.gave_up:
                         break
             finally:
                 device.command(self.safe_tensions)
@@ -308,7 +372,14 @@ class ServoLoop:
             if name not in self.stats.faults:
                 self.stats.faults.append(name)
             self._go_safe(t, faults)
+            if self.recovery.fault(t):
+                device.enable()
+            if self.recovery.reason:
+                self.stats.gave_up = True
+                self.stats.message = f"gave up: {self.recovery.reason}"
             return
+        self.recovery.healthy()
+        self.stats.recoveries = self.recovery.recoveries
         try:
             p = forward_kinematics(scene.geometry, sample.lengths)
         except UnreachableError:

@@ -82,6 +82,9 @@ class Scene:
     anatomy: Anatomy | None = None
     demo_force: np.ndarray | None = None
     caption: str = ""
+    explicit: frozenset[str] = frozenset()
+    """The ``hardware.*`` and ``limits.*`` keys the file sets: a live device's own record
+    (protocol v1.1's DEVICE_INFO) must match them, and fills in the rest."""
 
     def set_regions(self, regions) -> None:
         """Replace the compliance regions (`Region`) of every object that takes them."""
@@ -253,9 +256,13 @@ def load_scene(path: str | Path) -> Scene:
         lz=device.number("lz", 0.9, positive=True, high=10.0),
     )
     device.done()
-    hardware = _hardware(root.table("hardware"))
+    hardware_table = root.table("hardware")
+    hardware = _hardware(hardware_table)
 
     lim = root.table("limits")
+    explicit = frozenset(f"hardware.{k}" for k in hardware_table.data) | frozenset(
+        f"limits.{k}" for k in lim.data
+    )
     t_min = lim.number("t_min", hardware.t_min, low=0.0)
     t_max = lim.number("t_max", hardware.t_max, positive=True)
     lim.done()
@@ -312,6 +319,7 @@ def load_scene(path: str | Path) -> Scene:
         limits=limits,
         strategy=strategy,
         objects=objects,
+        explicit=explicit,
         start=start,
         regions=regions,
         show_regions=show,
