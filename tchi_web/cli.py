@@ -527,9 +527,10 @@ def _run(args: argparse.Namespace) -> int:
         fault_limit=args.fault_limit,
     )
     unrendered: list[tuple[float, float]] = []
+    watch: Callable[[ServoLoop], None] | None = None
     if lead is not None:  # note the stretches the feasibility filter could not render
 
-        def watch(loop: ServoLoop) -> None:
+        def note_unrendered(loop: ServoLoop) -> None:
             st = loop.state
             if st is None:
                 return
@@ -543,6 +544,18 @@ def _run(args: argparse.Namespace) -> int:
             else:
                 unrendered.append((t, t))
 
+        watch = note_unrendered
+    describe = getattr(device, "describe", None)  # a live device: what it said it is
+    if describe is not None:  # said as soon as the loop runs, so a user sees what is driven
+
+        def announce(loop: ServoLoop) -> None:
+            print(f"device {describe()}", flush=True)
+            loop.after_tick = watch
+            if watch is not None:
+                watch(loop)
+
+        loop.after_tick = announce
+    else:
         loop.after_tick = watch
     previous = signal.signal(signal.SIGTERM, lambda *_: loop.stop_event.set())
     try:
@@ -562,11 +575,8 @@ def _run(args: argparse.Namespace) -> int:
         read_recording(recorder.path).to_csv(csv_out)
         os.unlink(recorder.path)
     summary = stats.as_dict()
-    describe = getattr(device, "describe", None)
-    if describe is not None:
-        print(f"device {describe()}")
-        info = getattr(device, "info", None)
-        summary["device"] = None if info is None else dataclasses.asdict(info)
+    info = getattr(device, "info", None)
+    summary["device"] = None if info is None else dataclasses.asdict(info)
     if lead is not None:
         total = sum(b - a for a, b in unrendered)
         listed = ", ".join(f"{a:.3f}-{b:.3f} s" for a, b in unrendered[:10])

@@ -633,8 +633,9 @@ def test_protocol_document_matches_the_code():
     from tchi_web.devices import protocol
 
     text = (ROOT / "docs" / "protocol.md").read_text()
-    assert f"SAMPLE payload ({protocol._SAMPLE.size} bytes)" in text
-    assert f"COMMAND payload ({protocol._COMMAND.size} bytes)" in text
+    assert f"SAMPLE payload ({protocol.SAMPLE_PAYLOAD.size} bytes)" in text
+    assert f"COMMAND payload ({protocol.COMMAND_PAYLOAD.size} bytes)" in text
+    assert f"DEVICE_INFO payload ({protocol.DEVICE_INFO_PAYLOAD.size} bytes, v1.1)" in text
     assert protocol.HEADER.size == 18 and "| 18+n | 4 | CRC-32 |" in text
     for message in protocol.MessageType:
         assert re.search(rf"\| {message.value} \| {message.name} \|", text), message.name

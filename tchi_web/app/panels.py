@@ -159,7 +159,7 @@ class Frame:
         return (
             f"{timing}  \npriority {st.priority or '?'}; stale samples {st.stale}; "
             f"link {'LOST' if st.link_lost else 'ok'}; faults "
-            f"{', '.join(st.faults) or 'none'}"
+            f"{', '.join(st.faults) or 'none'}; recoveries {st.recoveries}"
         )
 
 

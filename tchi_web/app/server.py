@@ -588,16 +588,22 @@ class TchiApp:
         self._check_faults()
 
     def _check_faults(self) -> None:
+        """A notification to every page when the device faults, and when the loop has
+        recovered from it (ENABLE, then the force ramps in again)."""
         stats = self.loop.stats
         faults = ", ".join(stats.faults) + (" link lost" if stats.link_lost else "")
+        note = None
         if faults and faults != self._last_faults:
+            note = ("Device fault", f"{faults}: cables at t_min", "red")
+        elif not faults and self._last_faults and not stats.link_lost:
+            note = (
+                "Device recovered",
+                f"the force ramps in again (recovery {stats.recoveries} of this session)",
+                "green",
+            )
+        if note is not None:
             for client in list(self.server.get_clients().values()):
-                client.add_notification(
-                    "Device fault",
-                    f"{faults}: cables at t_min",
-                    color="red",
-                    auto_close_seconds=8.0,
-                )
+                client.add_notification(note[0], note[1], color=note[2], auto_close_seconds=8.0)
         self._last_faults = faults
 
     # ------------------------------------------------------------------ roles

@@ -112,10 +112,15 @@ def adopt_device_info(
             tension limits lie outside the device's own clamp.
     """
 
+    def show(value: object) -> str:
+        if isinstance(value, tuple):
+            return "(" + ", ".join(show(v) for v in value) + ")"
+        return f"{value:.6g}" if isinstance(value, float) else str(value)
+
     def refuse(field: str, device: object, scene: object) -> DeviceError:
         return DeviceError(
-            f"{uri}: the device's {field} is {device}, the scene's is {scene}: fix the scene's "
-            f"[{field.split('.')[0]}] or the device"
+            f"{uri}: the device's {field} is {show(device)}, the scene's is {show(scene)}: fix "
+            f"the scene's [{field.split('.')[0]}] or the device"
         )
 
     def close(a: float, b: float) -> bool:

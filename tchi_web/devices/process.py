@@ -79,6 +79,7 @@ STATE_DTYPE = np.dtype(
         ("stale", "<u8"),
         ("link_lost", "u1"),
         ("fifo", "u1"),
+        ("recoveries", "<u8"),
         ("running", "u1"),
     ]
 )
@@ -286,6 +287,7 @@ def _child(
             st.stale,
             st.link_lost,
             priority_granted(st.priority),
+            st.recoveries,
             running,
         )
 
@@ -447,6 +449,7 @@ class LoopProcess:
             faults=[f"device fault 0x{faults:x}"] if faults else [],
             message=self._message if lost else "",
             priority="SCHED_FIFO" if r["fifo"] else "normal",
+            recoveries=int(r["recoveries"]),
         )
 
     def recent_periods(self, seconds: float) -> np.ndarray:

@@ -303,7 +303,8 @@ class Recording:
                 columns = [chunk[c].tolist() for c in CSV_COLUMNS]
                 for k, c in enumerate(CSV_COLUMNS):
                     if c in names:
-                        columns[k] = [names[c][code] for code in columns[k]]
+                        known = names[c]  # a damaged row's code names nothing: "?"
+                        columns[k] = [known[i] if i < len(known) else "?" for i in columns[k]]
                 w.writerows(zip(*columns, strict=True))
         return len(rows)
 
@@ -368,6 +369,10 @@ def read_recording(path: str | Path) -> Recording:
             f"{path}: the recording's columns are not this version's ({ROW_DTYPE.itemsize}-byte "
             f"rows of {len(COLUMNS)} columns)"
         )
+    for key in _CODED.values():
+        names = meta.get(key)
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise RecordingError(f"{path}: the recording's header is damaged (its {key})")
     offset = 12 + size
     body = path.stat().st_size - offset
     n, dropped = divmod(body, ROW_DTYPE.itemsize)
@@ -404,7 +409,7 @@ def add_note(path: str | Path, t: float, kind: str, text: str, **fields) -> None
 def read_notes(path: str | Path) -> list[dict]:
     """A recording's notes, in time order (none without a side file; bad lines skipped)."""
     try:
-        lines = notes_path(path).read_text().splitlines()
+        lines = notes_path(path).read_bytes().decode("utf-8", "replace").splitlines()
     except FileNotFoundError:
         return []
     notes = []

@@ -392,12 +392,16 @@ def open_store(url: str | None = None, *, station: str = "") -> Store:
         raise StoreError(f"store URL {url!r}: {exc}") from None
     if engine.dialect.name == "sqlite":
         sqlalchemy.event.listen(engine, "connect", _sqlite_pragmas)
+    where = parsed.render_as_string(hide_password=True)
     try:
         _migrate(engine)
-    except sqlalchemy.exc.OperationalError as exc:
+    except sqlalchemy.exc.DatabaseError as exc:  # no server, or a file that is no database
         engine.dispose()
         reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
-        raise StoreError(f"store {parsed.render_as_string(hide_password=True)}: {reason}") from None
+        raise StoreError(f"store {where}: {reason}") from None
+    except StoreError as exc:
+        engine.dispose()
+        raise StoreError(f"store {where}: {exc}") from None
     return Store(engine, station=station)
 
 
@@ -408,7 +412,15 @@ def _migrate(engine: Engine) -> None:
             conn.execute(meta.insert().values(key="schema_version", value=str(SCHEMA_VERSION)))
             return
         row = conn.execute(sa.select(meta.c.value).where(meta.c.key == "schema_version")).first()
-        version = int(row[0]) if row else 0
+        try:
+            version = int(row[0]) if row else -1
+        except (TypeError, ValueError):
+            version = -1
+        if version < 1:
+            raise StoreError(
+                "the store's schema version is missing or damaged: not a tchi-web store, or a "
+                "damaged one"
+            )
         if version > SCHEMA_VERSION:
             raise StoreError(
                 f"the store's schema is version {version}, newer than this tchi-web's "
@@ -417,3 +429,4 @@ def _migrate(engine: Engine) -> None:
         for v in range(version + 1, SCHEMA_VERSION + 1):
             MIGRATIONS[v](conn)
             conn.execute(meta.update().where(meta.c.key == "schema_version").values(value=str(v)))
+        metadata.create_all(conn)  # a table lost from a copied file comes back, empty

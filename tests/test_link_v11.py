@@ -1,0 +1,318 @@
+"""Protocol v1.1 with both reference devices: `tchi-web emulate` (Python) and the C firmware in
+``firmware/`` built with cc. The same host tests run against both: the conformance checklist, a
+second run against a running device, recovery after a host stall, a stray frame far ahead, and
+DEVICE_INFO checked against the scene."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from conftest import ROOT
+
+from tchi_web.devices.conformance import run_checks
+from tchi_web.devices.link import DeviceEmulator, UdpTransport, _f32
+from tchi_web.devices.protocol import (
+    COMMAND_PAYLOAD,
+    LinkStats,
+    MessageType,
+    SequenceTracker,
+    decode,
+    encode,
+)
+from tchi_web.haptics.scene import load_scene
+
+WALL = str(ROOT / "scenes" / "wall.toml")
+
+
+@pytest.fixture(scope="session")
+def firmware(tmp_path_factory) -> str:
+    """The C firmware's POSIX UDP harness, built with the system's cc as its README says."""
+    cc = shutil.which("cc")
+    if cc is None:
+        pytest.fail("no C compiler (apt-get install build-essential)")
+    out = tmp_path_factory.mktemp("firmware") / "tchi-fw"
+    src = ROOT / "firmware"
+    build = subprocess.run(
+        [
+            cc,
+            "-O2",
+            "-std=c99",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-o",
+            str(out),
+            str(src / "tchi_device.c"),
+            str(src / "posix_udp.c"),
+            "-lm",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert build.returncode == 0, build.stderr
+    return str(out)
+
+
+def firmware_args(scene_path: str, *extra: str) -> list[str]:
+    """The harness's options for a scene: its geometry, start, hardware and limits."""
+    scene = load_scene(scene_path)
+    hw, lim = scene.hardware, scene.limits
+    return [
+        "--lx", repr(scene.geometry.lx),
+        "--lz", repr(scene.geometry.lz),
+        "--start", ",".join(repr(float(v)) for v in scene.start),
+        "--home", ",".join(repr(v) for v in hw.home_lengths_m),
+        "--counts-per-turn", str(hw.counts_per_turn),
+        "--gear", repr(hw.gear_ratio),
+        "--radius", repr(hw.pulley_radius_m),
+        "--t-min", repr(lim.t_min),
+        "--t-max", repr(lim.t_max),
+        *extra,
+    ]  # fmt: skip
+
+
+class Device:
+    """A reference device in its own process, listening on 127.0.0.1 (port chosen by it)."""
+
+    def __init__(self, kind: str, firmware: str, scene: str = WALL):
+        if kind == "emulator":
+            cmd = [sys.executable, "-m", "tchi_web", "emulate", "--listen", "udp://127.0.0.1:0",
+                   "--scene", scene]  # fmt: skip
+        else:
+            cmd = [firmware, "--listen", "127.0.0.1:0", *firmware_args(scene)]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline().strip()
+        assert line.startswith("listening on "), line
+        self.uri = line.removeprefix("listening on ")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.communicate()
+
+
+@pytest.fixture(params=["emulator", "firmware"])
+def device(request, firmware):
+    d = Device(request.param, firmware)
+    yield d
+    d.stop()
+
+
+def run(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "tchi_web", "run", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def finished(proc: subprocess.Popen, timeout: float = 60) -> tuple[int, dict, str, str]:
+    """The run's exit code, its JSON line (if any), stderr and stdout."""
+    out, err = proc.communicate(timeout=timeout)
+    lines = out.strip().splitlines()
+    stats = json.loads(lines[-1]) if lines and lines[-1].startswith("{") else {}
+    return proc.returncode, stats, err, out
+
+
+def started(proc: subprocess.Popen) -> str:
+    """Wait until the run's loop is running (its first line names the device)."""
+    line = proc.stdout.readline()
+    assert line.startswith("device "), line + proc.stderr.read()
+    time.sleep(0.2)
+    return line
+
+
+def stall(proc: subprocess.Popen, seconds: float) -> None:
+    """Hold the host up (SIGSTOP) for ``seconds``: the device's watchdog trips meanwhile."""
+    proc.send_signal(signal.SIGSTOP)
+    time.sleep(seconds)
+    proc.send_signal(signal.SIGCONT)
+
+
+def test_the_conformance_checklist_passes(device):
+    out = subprocess.run(
+        [sys.executable, "-m", "tchi_web", "conformance", "--device", device.uri, "--json"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    result = json.loads(out.stdout)
+    failed = [c for c in result["checks"] if not c["passed"]]
+    assert out.returncode == 0 and result["passed"], failed
+    assert len(result["checks"]) == 10
+
+
+def test_a_second_run_against_a_running_device_renders_and_a_stall_is_recovered(device):
+    """The old emulator dropped the second run's commands (its sequence restarted at 1) and
+    the host never re-enabled after a watchdog: force was gone for good. Now each run's ENABLE
+    opens a session, and a 60 ms host stall (the watchdog trips) is recovered from."""
+    for _ in range(2):
+        rc, stats, err, _ = finished(run("--device", device.uri, "--scene", WALL, "--duration",
+                                      "1", "--json"))  # fmt: skip
+        assert rc == 0, err
+        assert stats["faults"] == [] and stats["recoveries"] == 0 and stats["link"]["lost"] < 5
+        assert stats["device"]["minor_version"] == 1
+        assert stats["priority"] in ("normal",) or stats["priority"].startswith("SCHED_FIFO")
+    host = run("--device", device.uri, "--scene", WALL, "--duration", "2", "--json")
+    started(host)
+    stall(host, 0.06)
+    rc, stats, err, _ = finished(host)
+    assert rc == 0, err
+    assert stats["faults"] == ["device fault 0x1"]  # WATCHDOG
+    assert stats["recoveries"] >= 1 and not stats["gave_up"] and not stats["link_lost"]
+
+
+def test_a_stray_frame_far_ahead_is_recovered_from(device):
+    """One valid COMMAND numbered a million ahead, from another socket, moves the device's
+    window past the host's numbers: the host's commands are dropped, the watchdog trips, and
+    the host's next ENABLE opens a new window."""
+    host = run("--device", device.uri, "--scene", WALL, "--duration", "1.5", "--json")
+    started(host)
+    stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    address = device.uri.removeprefix("udp://").rsplit(":", 1)
+    payload = COMMAND_PAYLOAD.pack(0, 1.0, 1.0, 1.0)
+    stray.sendto(encode(MessageType.COMMAND, 1_000_000, 0, payload), (address[0], int(address[1])))
+    stray.close()
+    rc, stats, err, _ = finished(host)
+    assert rc == 0, err
+    assert stats["recoveries"] >= 1 and stats["faults"] == ["device fault 0x1"]
+
+
+def test_repeated_faults_end_the_run_with_exit_4(firmware):
+    d = Device("firmware", firmware)
+    try:
+        host = run("--device", d.uri, "--scene", WALL, "--duration", "5", "--fault-limit", "1",
+                   "--json")  # fmt: skip
+        started(host)
+        stall(host, 0.06)
+        time.sleep(0.8)
+        stall(host, 0.06)
+        rc, stats, err, _ = finished(host)
+    finally:
+        d.stop()
+    assert rc == 4
+    assert stats["gave_up"] and stats["recoveries"] == 1
+    assert err.strip().splitlines() == [
+        "tchi-web run: gave up: 2 device faults within 10 s (more than 1); cables commanded "
+        "to t_min"
+    ]
+
+
+def test_device_info_fills_what_the_scene_leaves_open_and_refuses_a_mismatch(firmware, tmp_path):
+    """The device homes at other lengths and has a 12 mm pulley. A scene that does not say
+    adopts both (and the t_max they imply); one that sets the radius is refused in one line."""
+    d = subprocess.Popen(
+        [firmware, "--listen", "127.0.0.1:0",
+         *firmware_args(WALL, "--home", "0.45,0.62,1.01", "--radius", "0.012", "--t-max", "12")],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    uri = d.stdout.readline().strip().removeprefix("listening on ")
+    open_scene = WALL  # sets [limits] t_min = 0.22 (the device's too), no [hardware]
+    strict = tmp_path / "strict.toml"
+    strict.write_text((ROOT / "scenes" / "wall.toml").read_text() + "\n[hardware]\n"
+                      "pulley_radius_m = 0.010\n")  # fmt: skip
+    try:
+        proc = run("--device", uri, "--scene", open_scene, "--duration", "0.5", "--json")
+        rc, stats, err, printed = finished(proc)
+        refused = run("--device", uri, "--scene", str(strict), "--duration", "0.5")
+        rc2, _, err2, _ = finished(refused)
+    finally:
+        d.send_signal(signal.SIGTERM)
+        d.communicate(timeout=10)
+    assert rc == 0, err
+    out = stats["device"]
+    assert out["firmware"] == "tchi-fw posix-udp" and out["pulley_radius_m"] == _f32(0.012)
+    assert "adopted from the device: home_lengths_m, pulley_radius_m, t_max" in printed
+    assert rc2 == 2
+    assert err2.strip().splitlines() == [
+        f"tchi-web: error: {uri}: the device's hardware.pulley_radius_m is 0.012, the "
+        "scene's is 0.01: fix the scene's [hardware] or the device"
+    ]
+
+
+def test_a_flood_of_stray_numbers_does_not_make_lost_absurd():
+    """Valid frames with random numbers (a flood of garbage that happens to be valid) used to
+    count 2e13 lost; a jump past MAX_GAP counts once as jumped."""
+    import random
+
+    tracker = SequenceTracker(stats=LinkStats())
+    rng = random.Random(1)
+    for k in range(1, 2001):
+        tracker.accept(k if k % 3 else rng.getrandbits(32))
+    assert tracker.stats.lost < 10_000 and tracker.stats.jumped > 100
+
+
+class _OldWays(DeviceEmulator):
+    """A device written from the v1 document's gaps: HEARTBEAT feeds the watchdog and the clamp
+    compares in float64."""
+
+    def _handle(self, frame, now):
+        if frame.type == MessageType.HEARTBEAT:
+            self.last_command = now
+            return
+        super()._handle(frame, now)
+        if frame.type == MessageType.COMMAND and len(frame.payload) == COMMAND_PAYLOAD.size:
+            _, *values = COMMAND_PAYLOAD.unpack(frame.payload)
+            if self.enabled and all(math.isfinite(v) for v in values):
+                lo, hi = self.limits.t_min, self.limits.t_max  # float64
+                self.saturated = any(v < lo or v > hi for v in values)
+
+
+def test_the_checklist_fails_a_device_written_the_old_way():
+    from tchi_web.devices.device import FingerPhysics
+
+    scene = load_scene(WALL)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    physics = FingerPhysics(scene.geometry, scene.hardware, scene.limits, scene.start,
+                            lambda t: tuple(scene.start))  # fmt: skip
+    bad = _OldWays(UdpTransport(sock), physics, scene.limits)
+    thread = threading.Thread(target=bad.serve, daemon=True)
+    thread.start()
+    host = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    host.bind(("127.0.0.1", 0))
+    try:
+        results = {r.name: r for r in run_checks(UdpTransport(host, sock.getsockname()))}
+    finally:
+        bad.stop_event.set()
+        thread.join(5)
+    assert not results["clamping and SATURATED"].passed
+    assert "float32" in results["clamping and SATURATED"].detail
+    assert not results["watchdog"].passed and "HEARTBEAT" in results["watchdog"].detail
+    passed = {name for name, r in results.items() if r.passed}
+    assert passed == set(results) - {"clamping and SATURATED", "watchdog"}
+
+
+def test_the_document_s_worked_examples_decode_to_what_it_says():
+    import re
+
+    from tchi_web.devices.protocol import DeviceInfo, Sample
+
+    text = (ROOT / "docs" / "protocol.md").read_text()
+    blocks = [bytes.fromhex(b.replace("\n", " ")) for b in re.findall(r"```\n([0-9a-f \n]+)```",
+                                                                       text)]  # fmt: skip
+    frames = [decode(b) for b in blocks]
+    assert [f.type for f in frames] == [1, 2, 3, 4, 5, 6]
+    sample = Sample.unpack(frames[0].payload)
+    assert sample.counts == (120, -45, 3) and sample.command_age_us == 800
+    assert [round(v, 6) for v in sample.applied] == [0.22, 1.5, 2.0]
+    assert frames[1].seq == 42 and COMMAND_PAYLOAD.unpack(frames[1].payload)[0] == 0
+    info = DeviceInfo.unpack(frames[5].payload)
+    assert info.firmware == "tchi-fw posix-udp" and info.counts_per_turn == 2000
+    assert info.watchdog_us == 20_000 and info.directions == (1, 1, 1)
