@@ -656,7 +656,7 @@ def _conformance(args: argparse.Namespace) -> int:
 def _emulate_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "emulate",
-        help="emulate TCHI firmware (protocol v1) in this process",
+        help="emulate TCHI firmware (protocol v1.1) in this process",
         description="Behave as the device's firmware: integrate a simulated TCHI at 1 kHz, "
         "answer with encoder counts, apply commanded tensions within limits, trip a 20 ms "
         "watchdog.",

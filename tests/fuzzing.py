@@ -104,8 +104,8 @@ def scene_variant(text: str, rng: random.Random) -> dict:
             child = node[key]
             if isinstance(child, dict):
                 node = child
-            elif isinstance(child, list) and child and isinstance(child[0], dict):
-                node = rng.choice(child)
+            elif isinstance(child, list) and (tables := [c for c in child if isinstance(c, dict)]):
+                node = rng.choice(tables)
             else:
                 break
         keys = list(node)

@@ -117,7 +117,8 @@ def test_scene_files_raise_only_scene_errors(tmp_path, seed, rng, how):
 ))  # fmt: skip
 def test_trajectory_csvs_raise_only_trajectory_errors(tmp_path, text):
     path = tmp_path / "fuzz.csv"
-    path.write_text(text)
+    data = text.encode()
+    path.write_bytes(data if len(data) % 3 else data + b"\xff\xfe")  # and bytes not UTF-8
     with contextlib.suppress(TrajectoryError):
         read_trajectory(path)
 
@@ -204,3 +205,16 @@ def test_the_fuzz_seeds_are_what_the_parsers_take():
         path.write_text(text)
         load_scene(path)
     assert random.Random(1).random() != random.Random(2).random()
+
+
+def test_what_bench_fuzz_found_stays_fixed():
+    """Inputs ``bench/fuzz.py`` found (kept in ``tests/data/fuzz``): a store file whose damaged
+    text SQLite hands back undecodable."""
+    import shutil
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "store.sqlite"
+        shutil.copy(ROOT / "tests" / "data" / "fuzz" / "store_bad_text.sqlite", path)
+        with pytest.raises(StoreError, match="not a database"):
+            open_store(f"sqlite:///{path}")

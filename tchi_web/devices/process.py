@@ -452,6 +452,11 @@ class LoopProcess:
             recoveries=int(r["recoveries"]),
         )
 
+    @property
+    def pid(self) -> int | None:
+        """The servo process's id (None before it starts)."""
+        return self._process.pid
+
     def recent_periods(self, seconds: float) -> np.ndarray:
         """Periods between the child's tick starts of the last ``seconds``, s."""
         return self._ring.recent_periods(seconds, self.period)

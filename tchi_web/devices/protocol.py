@@ -68,7 +68,7 @@ MAX_PAYLOAD = 256
 
 
 class MessageType(IntEnum):
-    """Message types of protocol v1."""
+    """Message types of protocol v1.1 (DEVICE_INFO is new in 1.1)."""
 
     SAMPLE = 1  # device -> host: encoder counts, applied tensions, status, faults
     COMMAND = 2  # host -> device: three tensions (N) or currents (A)

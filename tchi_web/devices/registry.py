@@ -8,7 +8,7 @@ where its device is defined, with the options it takes and an example for error 
 - `register_device` for a device of its own (``sim``, ``replay``): a function that opens it;
 - `register_transport` for a byte transport to firmware (``udp``, ``serial``): a class with
   ``connect`` (host side) and ``listen`` (the emulator's side); its devices are `LinkDevice`
-  over it, speaking protocol v1.
+  over it, speaking protocol v1.1.
 
 `parse_device_uri` checks a URI against the registry (scheme, address, options) without opening
 anything; `open_device` opens it for a scene; `listen_transport` opens a transport's device
@@ -95,7 +95,7 @@ class DeviceURI:
 
 
 class Transport(Protocol):
-    """Frames to and from one peer (protocol v1, see ``docs/protocol.md``).
+    """Frames to and from one peer (protocol v1.1, see ``docs/protocol.md``).
 
     Attributes:
         name: the scheme.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import math
 from collections.abc import Sequence
@@ -32,8 +33,12 @@ def read_trajectory(path: str | Path) -> list[tuple[int, float, tuple[float, flo
     path = Path(path)
     if not path.is_file():
         raise TrajectoryError(f"{path}: no such trajectory file")
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TrajectoryError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     samples = []
-    with path.open(newline="") as f:
+    with io.StringIO(text, newline="") as f:
         reader = csv.reader(f)
         header = next(reader, None)
         if header is None or [h.strip() for h in header] != ["t", "x", "y", "z"]:

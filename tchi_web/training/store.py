@@ -399,6 +399,9 @@ def open_store(url: str | None = None, *, station: str = "") -> Store:
         engine.dispose()
         reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
         raise StoreError(f"store {where}: {reason}") from None
+    except UnicodeDecodeError:  # a damaged file's text that SQLite hands back
+        engine.dispose()
+        raise StoreError(f"store {where}: file is not a database (damaged text)") from None
     except StoreError as exc:
         engine.dispose()
         raise StoreError(f"store {where}: {exc}") from None
