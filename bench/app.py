@@ -45,6 +45,20 @@ from tchi_web.haptics.scene import SCENES
 _ZSTD = zstandard.ZstdDecompressor()
 
 
+def start_app() -> tuple[TchiApp, int]:
+    """The app as ``tchi-web serve`` runs it (the back, the simulated student palpating), on a
+    free port of 127.0.0.1, started and given 2 s to settle: (app, port)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    app = TchiApp(
+        SCENES / "back.toml", device="sim?script=palpate", port=port, instructor_token="bench"
+    )
+    app.start()
+    time.sleep(2.0)
+    return app, port
+
+
 def loop_figures(app: TchiApp, seconds: float, window: float | None = None) -> dict[str, float]:
     """Sleep ``seconds``, then the loop's figures over the last ``window`` s (default: those)."""
     time.sleep(seconds)
@@ -155,14 +169,7 @@ def main() -> None:
     parser.add_argument("--clients", type=int, default=10, help="clients in the second phase")
     args = parser.parse_args()
     floor = machine_floor(args.seconds)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    app = TchiApp(
-        SCENES / "back.toml", device="sim?script=palpate", port=port, instructor_token="bench"
-    )
-    app.start()
-    time.sleep(2.0)
+    app, port = start_app()
     try:
         alone = loop_figures(app, args.seconds)
         parent, child = multiprocessing.Pipe()

@@ -25,15 +25,11 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import os
-import socket
 import time
 
 import numpy as np
-from app import crowd
+from app import crowd, start_app
 from loop import machine_floor
-
-from tchi_web.app.server import TchiApp
-from tchi_web.haptics.scene import SCENES
 
 
 def rss_mb(pid: int) -> float:
@@ -63,14 +59,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=float, default=2.0, help="minutes left out of slopes")
     args = parser.parse_args()
     floor = machine_floor(20.0)  # the share of the wait's own periods over 2 ms
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    app = TchiApp(
-        SCENES / "back.toml", device="sim?script=palpate", port=port, instructor_token="soak"
-    )
-    app.start()
-    time.sleep(2.0)
+    app, port = start_app()
     seconds = 60.0 * args.minutes
     parent, child = multiprocessing.Pipe()
     runner = multiprocessing.Process(

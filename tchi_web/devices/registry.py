@@ -295,21 +295,24 @@ def open_device(text: str, scene: Scene, *, rate_hz: float = 1000.0) -> HapticDe
     return _SCHEMES[uri.scheme].open(uri, scene, rate_hz)
 
 
-def connect_transport(text: str) -> Transport:
-    """The host side of a transport URI, raw frames only (``tchi-web conformance``)."""
+def _transport_of(text: str, doing: str) -> tuple[DeviceURI, TransportClass]:
+    """The URI and its transport class; a scheme without one (sim, replay) fails naming the
+    transports there are."""
     uri = parse_device_uri(text)
     transport = _SCHEMES[uri.scheme].transport
     if transport is None:
-        connectable = ", ".join(s.example for s in _SCHEMES.values() if s.transport)
-        raise uri.fail(f"no frames to talk on {uri.scheme}: use {connectable}")
+        there = ", ".join(s.example for s in _SCHEMES.values() if s.transport)
+        raise uri.fail(f"cannot {doing} on {uri.scheme}: use {there}")
+    return uri, transport
+
+
+def connect_transport(text: str) -> Transport:
+    """The host side of a transport URI, raw frames only (``tchi-web conformance``)."""
+    uri, transport = _transport_of(text, "talk raw frames")
     return transport.connect(uri)
 
 
 def listen_transport(text: str) -> tuple[Transport, str]:
     """The device side of a transport URI, for the emulator: (transport, URI for the host)."""
-    uri = parse_device_uri(text)
-    transport = _SCHEMES[uri.scheme].transport
-    if transport is None:
-        listenable = ", ".join(s.example for s in _SCHEMES.values() if s.transport)
-        raise uri.fail(f"cannot listen on {uri.scheme}: use {listenable}")
+    uri, transport = _transport_of(text, "listen")
     return transport.listen(uri)
