@@ -44,3 +44,34 @@ def test_paper_example_2_shows_infeasible(browser, example_2):
     )
     page.screenshot(path=str(SHOTS / "paper_example_3.png"))
     page.close()
+
+
+def test_an_infeasible_force_s_read_out_gives_its_true_distance_outside():
+    """Outside the force set, a facet's plane can understate how far a force is from anything
+    renderable (here 1.9x, past a vertex of the set); the read-out gives the distance to
+    the nearest renderable force, the nearest map's residual."""
+    import numpy as np
+
+    from tchi_web import available_force_set, check_force, map_force
+    from tchi_web.app.panels import verdict_text
+    from tchi_web.app.view import Display
+    from tchi_web.haptics.scene import load_scene
+
+    scene = load_scene(SCENES / "paper_example_2.toml")
+    p = np.asarray(scene.start)
+    fs = available_force_set(scene.geometry, p, scene.limits)
+    vertex = fs.vertices[int(np.argmax(np.linalg.norm(fs.vertices, axis=1)))]
+    desired = vertex * 1.3  # out past the set's farthest corner
+    mapped = map_force(scene.geometry, p, desired, scene.limits, "nearest")
+    check = check_force(scene.geometry, p, desired, scene.limits)
+    d = Display(
+        position=p,
+        desired=desired,
+        rendered=mapped.force,
+        tensions=mapped.tensions,
+        check=check,
+        force_set=fs,
+    )
+    text = verdict_text(d, scene)
+    assert f"outside the force set by {mapped.error:.3f} N" in text
+    assert mapped.error > 1.5 * abs(fs.margin(desired))  # the facet margin understated it

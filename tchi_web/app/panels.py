@@ -27,7 +27,7 @@ import viser
 import viser.uplot
 
 from tchi_web.app.view import VIEWS, Display, View, camera_pose, tension_bar
-from tchi_web.core import STRATEGIES, Strategy, TchiError
+from tchi_web.core import STRATEGIES, SingularPoseError, Strategy, TchiError, map_force
 
 if TYPE_CHECKING:
     from tchi_web.app.server import History, TchiApp
@@ -97,10 +97,16 @@ def verdict_text(d: Display, scene: Scene) -> str:
         ok = limits.t_min <= t <= limits.t_max
         lines.append(f"t{i} = {t:+.3f} N {'pass' if ok else 'FAIL'}")
     if d.force_set is not None:
-        lines.append(
-            f"capacity margin {d.force_set.margin(d.desired):+.3f} N, "
-            f"inscribed ball {d.force_set.inscribed_radius:.2f} N"
-        )
+        if check.feasible:  # inside: the distance to the nearest facet of the force set
+            where = f"capacity margin {d.force_set.margin(d.desired):+.3f} N"
+        else:  # outside: the true distance, to the nearest renderable force (a facet's plane
+            # can understate it many times over near an edge or vertex of the set)
+            try:
+                gap = map_force(scene.geometry, d.position, d.desired, limits, "nearest").error
+                where = f"outside the force set by {gap:.3f} N (to the nearest renderable force)"
+            except SingularPoseError:
+                where = "on the base plane: no force is renderable"
+        lines.append(f"{where}, inscribed ball {d.force_set.inscribed_radius:.2f} N")
     lines.append(
         f"rendered ({scene.strategy}): "
         + ", ".join(f"{f:+.2f}" for f in d.rendered)
