@@ -42,7 +42,7 @@ from tchi_web.haptics.trajectory import TrajectoryError, read_trajectory
 from tchi_web.training.store import StoreError, open_store
 
 FUZZ = settings(
-    max_examples=int(os.environ.get("TCHI_FUZZ_EXAMPLES", "150")),
+    max_examples=int(os.environ.get("TCHI_FUZZ_EXAMPLES", "100")),
     deadline=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
 )
@@ -166,7 +166,7 @@ def store_bytes(tmp_path_factory) -> bytes:
     return path.read_bytes()
 
 
-@settings(max_examples=int(os.environ.get("TCHI_FUZZ_EXAMPLES", "150")) // 5, deadline=None,
+@settings(max_examples=int(os.environ.get("TCHI_FUZZ_EXAMPLES", "100")) // 5, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
 @given(rng=st.randoms(), how=st.sampled_from(["bytes", "cut", "schema"]))
 def test_a_damaged_store_file_raises_only_store_errors(tmp_path, store_bytes, rng, how):

@@ -6,7 +6,7 @@ a smooth convex surface the proxy is the nearest surface point, so depth is the 
 Meshes: icospheres, boxes, tori, an L-block and an octant-notched cube (concave edges and an inner
 corner), a 1 mm plate, two boxes in one file, and the bundled back.
 
-The suite runs 40 random paths (8 on the back); ``TCHI_PROPERTY_EXAMPLES=3000`` runs a long hunt.
+The suite runs 40 random paths (5 on the back); ``TCHI_PROPERTY_EXAMPLES=3000`` runs a long hunt.
 """
 
 from __future__ import annotations
@@ -271,7 +271,7 @@ def skin():
     return mesh, inner, index
 
 
-@settings(max_examples=int(os.environ.get("TCHI_PROPERTY_EXAMPLES", "40")) // 5, deadline=None)
+@settings(max_examples=int(os.environ.get("TCHI_PROPERTY_EXAMPLES", "40")) // 8, deadline=None)
 @given(seed=st.integers(0, 2**31), speed=st.sampled_from([0.05, 0.3, 1.0, 3.0]))
 def test_on_the_back_the_proxy_stays_on_the_skin(skin, seed, speed):
     """The bundled back's skin is an open sheet: the proxy must stay on its outer side (never

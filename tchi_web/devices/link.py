@@ -19,6 +19,7 @@ both follow.
 from __future__ import annotations
 
 import contextlib
+import importlib.metadata
 import math
 import os
 import socket
@@ -555,10 +556,9 @@ class DeviceEmulator:
 
     def info(self) -> DeviceInfo:
         """This device's DEVICE_INFO: its hardware record and limits."""
-        from tchi_web import __version__
-
         hw = self.physics.hardware
-        major, minor, patch = ([int(p) for p in __version__.split(".")[:3]] + [0, 0, 0])[:3]
+        release = importlib.metadata.version("tchi-web").split(".")
+        major, minor, patch = ([int(p) if p.isdigit() else 0 for p in release[:3]] + [0, 0])[:3]
         return DeviceInfo(
             home_lengths_m=hw.home_lengths_m,
             counts_per_turn=hw.counts_per_turn,
