@@ -41,9 +41,10 @@ from tchi_web.haptics.scene import SceneError, load_scene
 from tchi_web.haptics.trajectory import TrajectoryError, read_trajectory
 from tchi_web.training.store import StoreError, open_store
 
-FUZZ = settings(
+FUZZ = settings(  # the same cases every run: CI stays deterministic, bench/fuzz.py explores
     max_examples=int(os.environ.get("TCHI_FUZZ_EXAMPLES", "100")),
     deadline=None,
+    derandomize=True,
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
 )
 
@@ -167,6 +168,7 @@ def store_bytes(tmp_path_factory) -> bytes:
 
 
 @settings(max_examples=int(os.environ.get("TCHI_FUZZ_EXAMPLES", "100")) // 5, deadline=None,
+          derandomize=True,
           suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
 @given(rng=st.randoms(), how=st.sampled_from(["bytes", "cut", "schema"]))
 def test_a_damaged_store_file_raises_only_store_errors(tmp_path, store_bytes, rng, how):

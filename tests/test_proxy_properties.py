@@ -271,7 +271,11 @@ def skin():
     return mesh, inner, index
 
 
-@settings(max_examples=int(os.environ.get("TCHI_PROPERTY_EXAMPLES", "40")) // 8, deadline=None)
+@settings(
+    max_examples=int(os.environ.get("TCHI_PROPERTY_EXAMPLES", "40")) // 8,
+    deadline=None,
+    derandomize=True,
+)
 @given(seed=st.integers(0, 2**31), speed=st.sampled_from([0.05, 0.3, 1.0, 3.0]))
 def test_on_the_back_the_proxy_stays_on_the_skin(skin, seed, speed):
     """The bundled back's skin is an open sheet: the proxy must stay on its outer side (never
