@@ -3,7 +3,8 @@
 Each tick (default 1 kHz): read the device's newest sample; forward kinematics (eq. 4) of its
 cable lengths; the controller (the paper's three modes: ``force`` renders the scene's contact
 forces, ``position`` pulls the fingertip towards a target point, ``combined`` does both); the
-feasibility filter `map_force`; command the tensions; record the tick.
+feasibility filter `map_force` (on floats: `map_force_floats`); command the tensions; record
+the tick.
 
 Safety, as mature haptic SDKs do it: forces ramp in over ``ramp_s`` at start and after any
 fault, and the ramp only begins once the unramped force is small (a finger that starts inside
@@ -33,7 +34,7 @@ from tchi_web.core import (
     UnreachableError,
     VecLike,
     forward_kinematics,
-    map_force,
+    map_force_floats,
 )
 from tchi_web.devices.device import HapticDevice
 from tchi_web.devices.realtime import (
@@ -414,18 +415,20 @@ class ServoLoop:
         d = clock()
         stage_sum["contact"] += d - c
         try:
-            mapped = map_force(scene.geometry, x, scaled, scene.limits, scene.strategy)
+            lim = scene.limits
+            r, tensions, _, saturated, feasible = map_force_floats(
+                scene.geometry, *x, *scaled, lim.t_min, lim.t_max, scene.strategy
+            )
         except SingularPoseError:
             self._go_safe(t, faults, x)
             return
         lo, hi = scene.limits.t_min, scene.limits.t_max
-        t1, t2, t3 = (min(max(v, lo), hi) for v in mapped.tensions.tolist())
+        t1, t2, t3 = (min(max(v, lo), hi) for v in tensions)
         e = clock()
         stage_sum["map"] += e - d
         device.command((t1, t2, t3))
         f = clock()
         stage_sum["command"] += f - e
-        r = mapped.force.tolist()
         step = HapticStep(
             t=t,
             position=x,
@@ -433,12 +436,12 @@ class ServoLoop:
             desired=desired,
             rendered=(r[0], r[1], r[2]),
             tensions=(t1, t2, t3),
-            feasible=mapped.feasible,
+            feasible=feasible,
             in_contact=deepest is not None,
             depth=0.0 if deepest is None else deepest.depth,
             object=name,
             layer="" if deepest is None else deepest.layer,
-            saturated=mapped.saturated,
+            saturated=saturated,
         )
         self._publish(
             TickState(
