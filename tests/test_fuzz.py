@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import random
 import sqlite3
 from pathlib import Path
 
@@ -197,16 +196,14 @@ def test_a_damaged_store_file_raises_only_store_errors(tmp_path, store_bytes, rn
     store.engine.dispose()
 
 
-def test_the_fuzz_seeds_are_what_the_parsers_take():
+def test_the_fuzz_seeds_are_what_the_parsers_take(tmp_path):
     """The seeds are valid inputs, so mutations start near the parsers' happy paths."""
     for frame in FRAME_SEEDS:
         decode(frame)
     for text in SCENE_SEEDS:
-        path = ROOT / "out" / "seed.toml"
-        path.parent.mkdir(exist_ok=True)
+        path = tmp_path / "seed.toml"
         path.write_text(text)
         load_scene(path)
-    assert random.Random(1).random() != random.Random(2).random()
 
 
 def test_what_bench_fuzz_found_stays_fixed():
