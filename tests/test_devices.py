@@ -428,8 +428,17 @@ def test_paper_figure_7_reproduced(cli, tmp_path):
     assert run.rc == 0, run.err
     rows = list(csv.DictReader(out.open()))
     keys = ("t", "x", "y", "z", "fd_x", "fd_y", "fd_z", "fr_x", "fr_y", "fr_z", "t1", "t2", "t3")
-    col = {k: np.array([float(r[k]) for r in rows]) for k in keys}
-    assert len(rows) == 3000 and col["t"][-1] >= 2.99  # s since the start, one row a tick
+    every = {k: np.array([float(r[k]) for r in rows]) for k in keys}
+    assert len(rows) == 3000 and every["t"][-1] >= 2.99  # s since the start, one row a tick
+    # A tick whose sample went stale (this process descheduled for over 3 ms on a loaded
+    # machine) renders nothing: it commands t_min and has no sample number. Such ticks are rare,
+    # and the figure is read from the ticks that rendered, as the pipeline saw them.
+    live = np.array([int(r["seq"]) != 0 for r in rows])
+    assert live.sum() >= 2970
+    for k in ("t1", "t2", "t3"):
+        np.testing.assert_array_equal(every[k][~live], 0.22)
+    rows = [r for r, keep in zip(rows, live, strict=True) if keep]
+    col = {k: v[live] for k, v in every.items()}
     # The wall as the scene file states it, read here with tomllib, not through the code.
     wall = tomllib.loads(Path(WALL).read_text())["objects"][0]
     wall_y, (c1, c2) = wall["point"][1], wall["ramp"]["coefficients"]
@@ -442,8 +451,8 @@ def test_paper_figure_7_reproduced(cli, tmp_path):
     np.testing.assert_array_equal(touching, col["y"] > wall_y)
     assert touching.any() and not touching[:1000].any()
     depth = col["y"][touching] - wall_y
-    # The velocity the pipeline sees: the backward difference between ticks (whatever their
-    # spacing on a loaded machine).
+    # The velocity the pipeline sees: the backward difference between the ticks it rendered
+    # (whatever their spacing on a loaded machine).
     vy = (np.diff(col["y"]) / np.diff(col["t"]))[touching[1:]]
     ramp = np.minimum(c1 * depth + c2 * depth**2, cap)
     np.testing.assert_allclose(-col["fd_y"][touching], ramp + damping * vy, atol=1e-6)
@@ -457,7 +466,7 @@ def test_paper_figure_7_reproduced(cli, tmp_path):
         F = np.array([col["fr_x"][k], col["fr_y"][k], col["fr_z"][k]])
         np.testing.assert_allclose(A @ T, F, atol=1e-9)
     # Tensions (7c): every cable taut, never below the paper's 0.22 N.
-    assert min(col["t1"].min(), col["t2"].min(), col["t3"].min()) >= 0.22
+    assert min(every["t1"].min(), every["t2"].min(), every["t3"].min()) >= 0.22
 
 
 # ----------------------------------------------------------------------------- servo loop
