@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from tchi_web.haptics.scene import HapticPipeline, load_scene
+from tchi_web.haptics import HapticPipeline, load_scene
 
 SCENE = """
 title = "A ball on a stick"

@@ -12,9 +12,8 @@ import argparse
 import subprocess
 import sys
 
-from tchi_web.devices.registry import open_device
-from tchi_web.devices.servo import ServoLoop
-from tchi_web.haptics.scene import load_scene
+from tchi_web.devices import ServoLoop, open_device
+from tchi_web.haptics import load_scene
 
 
 def main() -> None:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tchi_web.devices.recording import COLUMNS, read_recording
+from tchi_web.devices import COLUMNS, read_recording
 
 
 def main() -> None:

@@ -18,8 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tchi_web.devices.recording import read_recording
-from tchi_web.devices.review import envelope, export_mcap, find_events
+from tchi_web.devices import envelope, export_mcap, find_events, read_recording
 
 
 def main() -> None:

@@ -33,8 +33,8 @@ from tchi_web.core import (
     map_force,
     statics_jacobian,
 )
-from tchi_web.devices.device import SCRIPTS
 from tchi_web.devices.recording import MODES
+from tchi_web.devices.simulated import SCRIPTS
 
 
 class UsageError(TchiError):
@@ -682,9 +682,9 @@ def _emulate_parser(sub: argparse._SubParsersAction) -> None:
 def _emulate(args: argparse.Namespace) -> int:
     import signal
 
-    from tchi_web.devices.device import FingerPhysics, scene_target
-    from tchi_web.devices.link import DeviceEmulator
+    from tchi_web.devices.emulator import DeviceEmulator
     from tchi_web.devices.registry import DeviceError, listen_transport, parse_device_uri
+    from tchi_web.devices.simulated import FingerPhysics, scene_target
     from tchi_web.haptics.scene import load_scene
 
     scene = load_scene(_scene_path(args.scene))

@@ -17,8 +17,15 @@ import pytest
 from conftest import ROOT
 
 from tchi_web import Geometry, statics_jacobian
-from tchi_web.devices.device import FingerPhysics, SimulatedDevice, scene_target, scripted_target
-from tchi_web.devices.link import LinkDevice, SerialTransport, UdpTransport, _now_us, open_pty
+from tchi_web.devices import (
+    FingerPhysics,
+    LinkDevice,
+    SerialTransport,
+    SimulatedDevice,
+    UdpTransport,
+    scene_target,
+    scripted_target,
+)
 from tchi_web.devices.process import Seqlock
 from tchi_web.devices.protocol import (
     Command,
@@ -31,11 +38,13 @@ from tchi_web.devices.protocol import (
     StreamDecoder,
     decode,
     encode,
+    now_us,
 )
 from tchi_web.devices.realtime import PeriodTally
 from tchi_web.devices.recording import ROW_DTYPE, read_recording
 from tchi_web.devices.registry import parse_device_uri
 from tchi_web.devices.servo import ServoLoop
+from tchi_web.devices.transports import open_pty
 from tchi_web.haptics.scene import SCENES, HapticPipeline, load_scene
 from tchi_web.haptics.trajectory import palpation_trajectory
 
@@ -162,7 +171,7 @@ def test_a_frame_that_arrives_while_the_host_is_held_up_is_not_late_forever():
 
     def send() -> None:
         device_side.peer = host_addr
-        device_side.send(encode(MessageType.SAMPLE, next(seq), _now_us(), sample))
+        device_side.send(encode(MessageType.SAMPLE, next(seq), now_us(), sample))
 
     class HeldUp(UdpTransport):
         hold = False

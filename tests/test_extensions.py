@@ -17,10 +17,15 @@ import pytest
 from conftest import ROOT
 from webpage import TOKEN, free_port, open_page, wait_for
 
-from tchi_web.devices.device import FingerPhysics, scripted_target
-from tchi_web.devices.link import DeviceEmulator
-from tchi_web.devices.registry import listen_transport, open_device, parse_device_uri
-from tchi_web.devices.servo import ServoLoop
+from tchi_web.devices import (
+    DeviceEmulator,
+    FingerPhysics,
+    ServoLoop,
+    listen_transport,
+    open_device,
+    parse_device_uri,
+    scripted_target,
+)
 from tchi_web.haptics.objects import OBJECT_TYPES
 from tchi_web.haptics.scene import SCENES, HapticPipeline, load_scene
 

@@ -18,8 +18,8 @@ import time
 import pytest
 from conftest import ROOT
 
+from tchi_web.devices import DeviceEmulator, UdpTransport
 from tchi_web.devices.conformance import run_checks
-from tchi_web.devices.link import DeviceEmulator, UdpTransport, _f32
 from tchi_web.devices.protocol import (
     COMMAND_PAYLOAD,
     LinkStats,
@@ -27,6 +27,7 @@ from tchi_web.devices.protocol import (
     SequenceTracker,
     decode,
     encode,
+    f32,
 )
 from tchi_web.devices.recording import read_recording
 from tchi_web.haptics.scene import load_scene
@@ -245,7 +246,7 @@ def test_device_info_fills_what_the_scene_leaves_open_and_refuses_a_mismatch(fir
         d.communicate(timeout=10)
     assert rc == 0, err
     out = stats["device"]
-    assert out["firmware"] == "tchi-fw posix-udp" and out["pulley_radius_m"] == _f32(0.012)
+    assert out["firmware"] == "tchi-fw posix-udp" and out["pulley_radius_m"] == f32(0.012)
     assert "adopted from the device: home_lengths_m, pulley_radius_m, t_max" in printed
     assert rc2 == 2
     assert err2.strip().splitlines() == [
@@ -283,7 +284,7 @@ class _OldWays(DeviceEmulator):
 
 
 def test_the_checklist_fails_a_device_written_the_old_way():
-    from tchi_web.devices.device import FingerPhysics
+    from tchi_web.devices import FingerPhysics
 
     scene = load_scene(WALL)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

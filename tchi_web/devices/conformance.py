@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import os
-import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,8 +26,9 @@ from tchi_web.devices.protocol import (
     Sample,
     Status,
     encode,
+    f32,
 )
-from tchi_web.devices.registry import Transport
+from tchi_web.devices.uri import Transport
 
 __all__ = ["CHECKS", "CheckResult", "Probe", "run_checks"]
 
@@ -37,11 +37,6 @@ ANSWER_S = 0.05
 WATCHDOG_SLACK_US = 5000
 """The first WATCHDOG sample's command age may exceed the watchdog period by this much (µs): a
 period of 1 ms to notice it, and a few periods of a device's own late ticks."""
-
-
-def f32(value: float) -> float:
-    """``value`` as float32 (what the wire carries)."""
-    return struct.unpack("<f", struct.pack("<f", value))[0]
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ that gets none talks to a v1.0 device. ENABLE starts a session (``docs/protocol.
 from __future__ import annotations
 
 import struct
+import time
 import zlib
 from dataclasses import asdict, dataclass, field
 from enum import IntEnum, IntFlag
@@ -52,6 +53,8 @@ __all__ = [
     "StreamDecoder",
     "decode",
     "encode",
+    "f32",
+    "now_us",
 ]
 
 MAGIC = b"TC"
@@ -244,6 +247,16 @@ class Command:
         if mode not in (0, 1):
             raise FrameError(f"unknown command mode {mode}")
         return cls((a, b, c), CommandMode(mode))
+
+
+def now_us() -> int:
+    """The host's monotonic clock, µs: the sender timestamp of every frame."""
+    return time.monotonic_ns() // 1000
+
+
+def f32(value: float) -> float:
+    """``value`` rounded to float32, as it travels on the wire."""
+    return struct.unpack("<f", struct.pack("<f", value))[0]
 
 
 def encode(type_: int, seq: int, timestamp_us: int, payload: bytes = b"") -> bytes:

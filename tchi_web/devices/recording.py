@@ -1,4 +1,4 @@
-"""The record of one servo tick, its one column schema, crash-safe recording, CSV, and replay.
+"""The record of one servo tick, its one column schema, crash-safe recording and CSV.
 
 `TickState` is what the loop did on one tick: the rendering `HapticStep` plus the device's side
 (cable lengths, mode, ramp gain, safe state, faults, sequence). `COLUMNS` is the one list of the
@@ -30,16 +30,9 @@ from typing import Literal
 import numpy as np
 
 from tchi_web.core import (
-    Geometry,
-    HardwareSpec,
     TchiError,
-    TensionLimits,
-    VecLike,
-    inverse_kinematics,
+    Vec3,
 )
-from tchi_web.devices.device import DeviceSample, DeviceStatus, HapticDevice, Vec, tchi_specs
-from tchi_web.devices.protocol import Fault, Status
-from tchi_web.devices.registry import DeviceURI, register_device
 from tchi_web.haptics.scene import HapticStep, Scene
 
 __all__ = [
@@ -53,7 +46,6 @@ __all__ = [
     "Recorder",
     "Recording",
     "RecordingError",
-    "ReplayDevice",
     "TickState",
     "add_note",
     "notes_path",
@@ -93,7 +85,7 @@ class TickState:
     """
 
     step: HapticStep
-    lengths: Vec
+    lengths: Vec3
     mode: Mode = "force"
     gain: float = 1.0
     safe: bool = False
@@ -280,14 +272,6 @@ class Recording:
         hi = len(t) if t_to is None else int(np.searchsorted(t, t_to, side="right"))
         return slice(lo, max(lo, hi))
 
-    @classmethod
-    def from_ticks(
-        cls, ticks: Iterable[TickState], objects: Sequence[str], meta: dict | None = None
-    ) -> Recording:
-        """A recording held in memory (``objects``: the scene's object names, in order)."""
-        names = ("", *objects)
-        return cls(_header(names, meta), ticks_to_rows(ticks, names))
-
     def to_csv(
         self, path: str | Path, t_from: float | None = None, t_to: float | None = None
     ) -> int:
@@ -421,68 +405,3 @@ def read_notes(path: str | Path) -> list[dict]:
         if isinstance(note, dict) and isinstance(note.get("t"), int | float):
             notes.append(note)
     return sorted(notes, key=lambda n: n["t"])
-
-
-class ReplayDevice(HapticDevice):
-    """Plays a recording's fingertip motion back in real time; commands are only noted."""
-
-    def __init__(
-        self,
-        path: str | Path,
-        geometry: Geometry,
-        hardware: HardwareSpec,
-        limits: TensionLimits,
-        rate_hz: float = 1000.0,
-    ):
-        self.recording = read_recording(path)
-        if len(self.recording) == 0:
-            raise RecordingError(f"{path}: the recording has no rows")
-        self.geometry, self.hardware = geometry, hardware
-        self.specs = tchi_specs(f"replay of {path}", geometry, hardware, limits, rate_hz)
-        d = self.recording.data
-        self.times = d["t"] - d["t"][0]
-        self.points = np.column_stack([d["x"], d["y"], d["z"]])
-        self.elapsed = 0.0
-        self._status = DeviceStatus()
-        self._seq = 0
-        self.applied: Vec = (limits.t_min, limits.t_min, limits.t_min)
-
-    @property
-    def duration_s(self) -> float:
-        return float(self.times[-1])
-
-    def open(self) -> None:
-        self.elapsed = 0.0
-
-    def close(self) -> None:
-        pass
-
-    def advance(self, dt: float) -> None:
-        self.elapsed += dt
-
-    def read(self) -> DeviceSample:
-        p = [float(np.interp(self.elapsed, self.times, self.points[:, k])) for k in range(3)]
-        lengths = inverse_kinematics(self.geometry, p)
-        counts = self.hardware.counts_from_lengths(lengths)
-        self._seq += 1
-        return DeviceSample(
-            t=time.monotonic(),
-            seq=self._seq,
-            counts=(int(counts[0]), int(counts[1]), int(counts[2])),
-            lengths=(float(lengths[0]), float(lengths[1]), float(lengths[2])),
-            applied=self.applied,
-            status=Status.ENABLED,
-            faults=Fault.NONE,
-        )
-
-    def command(self, tensions: VecLike) -> None:
-        self.applied = (float(tensions[0]), float(tensions[1]), float(tensions[2]))
-
-    @property
-    def status(self) -> DeviceStatus:
-        return self._status
-
-
-@register_device("replay", example="replay://FILE.tchi")
-def _open_replay(uri: DeviceURI, scene: Scene, rate_hz: float) -> HapticDevice:
-    return ReplayDevice(uri.address, scene.geometry, scene.hardware, scene.limits, rate_hz)

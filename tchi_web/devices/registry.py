@@ -1,32 +1,36 @@
-"""Device URIs: the one registry of schemes, used by the device factory, the servo process and
-the command line.
+"""The one registry of device URI schemes, used by the servo process and the command line.
 
-A device is named by a URI: ``sim?script=palpate``, ``udp://127.0.0.1:9000``,
-``serial:///dev/ttyACM0?baud=921600``, ``replay://run.tchi``. Each scheme is registered once,
-where its device is defined, with the options it takes and an example for error messages:
+Each scheme is registered once, with the options it takes and an example for error messages:
 
-- `register_device` for a device of its own (``sim``, ``replay``): a function that opens it;
-- `register_transport` for a byte transport to firmware (``udp``, ``serial``): a class with
-  ``connect`` (host side) and ``listen`` (the emulator's side); its devices are `LinkDevice`
-  over it, speaking protocol v1.1.
+- `register_device` for a device of its own: a function that opens it;
+- `register_transport` for a byte transport to firmware: a class with ``connect`` (host side)
+  and ``listen`` (the emulator's side); its devices are `LinkDevice` over it, speaking protocol
+  v1.1.
 
-`parse_device_uri` checks a URI against the registry (scheme, address, options) without opening
-anything; `open_device` opens it for a scene; `listen_transport` opens a transport's device
-side for ``tchi-web emulate``. Adding a transport is one class with `register_transport`.
+The registry imports the built-in devices and registers them here (``sim``, ``replay``,
+``udp``, ``serial``); they never import it. Extensions register theirs from Python, or, when
+installed as a package, through the ``tchi_web.devices`` entry point group (each entry point
+names a module that registers on import; loaded on first use, so they work from ``tchi-web
+serve``). `parse_device_uri` checks a URI without opening anything; `open_device` opens it for
+a scene; `listen_transport` opens a transport's device side for ``tchi-web emulate``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
-from urllib.parse import parse_qs, urlparse
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+from urllib.parse import parse_qs
 
-from tchi_web.core import TchiError
-from tchi_web.devices.protocol import Frame, LinkStats
+from tchi_web.core.extensions import load_entry_points
+from tchi_web.devices.device import HapticDevice
+from tchi_web.devices.link import LinkDevice
+from tchi_web.devices.replay import open_replay
+from tchi_web.devices.simulated import check_simulated, open_simulated
+from tchi_web.devices.transports import SerialTransport, UdpTransport, check_serial, check_udp
+from tchi_web.devices.uri import DeviceError, DeviceOpener, DeviceURI, Transport, TransportClass
 
 if TYPE_CHECKING:
-    from tchi_web.devices.device import HapticDevice
     from tchi_web.haptics.scene import Scene
 
 __all__ = [
@@ -42,96 +46,6 @@ __all__ = [
     "register_device",
     "register_transport",
 ]
-
-
-class DeviceError(TchiError):
-    """A device URI or option that cannot be used, or a device that cannot be opened."""
-
-
-@dataclass(frozen=True)
-class DeviceURI:
-    """A parsed device URI.
-
-    Attributes:
-        text: the URI as given.
-        scheme: ``sim``, ``udp``, ``serial``, ``replay`` or a registered one.
-        address: what follows ``scheme://`` up to the query ("" for ``sim``).
-        options: the query's ``key=value`` pairs (the last value of a repeated key).
-    """
-
-    text: str
-    scheme: str
-    address: str
-    options: dict[str, str] = field(default_factory=dict)
-
-    def fail(self, problem: str) -> DeviceError:
-        """A `DeviceError` naming this URI."""
-        return DeviceError(f"device URI {self.text!r}: {problem}")
-
-    def number(self, key: str, default: float, unit: str) -> float:
-        """Option ``key`` as a number (``unit`` for the message), or ``default``."""
-        try:
-            return float(self.options.get(key, default))
-        except ValueError:
-            raise self.fail(f"{key} must be a number ({unit})") from None
-
-    def whole(self, key: str, default: int) -> int:
-        """Option ``key`` as a whole number, or ``default``."""
-        try:
-            return int(self.options.get(key, default))
-        except ValueError:
-            raise self.fail(f"{key} must be a whole number") from None
-
-    def host_port(self) -> tuple[str, int]:
-        """``HOST:PORT`` of the address (port 0 allowed, for listening on any free port)."""
-        parsed = urlparse(f"//{self.address}")
-        try:
-            port = parsed.port
-        except ValueError:
-            port = None
-        if not parsed.hostname or port is None:
-            raise self.fail(f"{self.scheme} needs HOST:PORT, e.g. {self.scheme}://127.0.0.1:9000")
-        return parsed.hostname, port
-
-
-class Transport(Protocol):
-    """Frames to and from one peer (protocol v1.1, see ``docs/protocol.md``).
-
-    Attributes:
-        name: the scheme.
-        stats: the receiving end's counters.
-        error: "" while the transport works; what failed once its I/O has failed for good
-            (a serial port unplugged), which `LinkDevice` reports as a lost link.
-    """
-
-    name: str
-    stats: LinkStats
-    error: str
-
-    def send(self, data: bytes) -> None:
-        """Send one frame's bytes (never blocks; a full buffer drops it)."""
-        ...
-
-    def receive(self) -> list[Frame]:
-        """Every intact frame that has arrived since the last call (never blocks)."""
-        ...
-
-    def close(self) -> None: ...
-
-
-class TransportClass(Protocol):
-    """What `register_transport` needs of a transport class."""
-
-    def connect(self, uri: DeviceURI) -> Transport:
-        """The host side: a transport to the device at ``uri``."""
-        ...
-
-    def listen(self, uri: DeviceURI) -> tuple[Transport, str]:
-        """The device side (the emulator): a transport and the URI a host should use."""
-        ...
-
-
-DeviceOpener = Callable[["DeviceURI", "Scene", float], "HapticDevice"]
 
 
 @dataclass(frozen=True)
@@ -212,8 +126,6 @@ def register_transport(
         transport: TransportClass = cls  # type: ignore[assignment]
 
         def open_link(uri: DeviceURI, scene: Scene, rate_hz: float) -> HapticDevice:
-            from tchi_web.devices.link import LinkDevice
-
             def adopt(hardware, limits) -> None:  # the device's own record fills the gaps
                 scene.hardware, scene.limits = hardware, limits
 
@@ -245,11 +157,18 @@ def register_transport(
     return add
 
 
-def _load_builtins() -> None:
-    """Import the modules that register the bundled schemes (sim, replay, udp, serial)."""
-    import tchi_web.devices.device
-    import tchi_web.devices.link
-    import tchi_web.devices.recording  # noqa: F401
+register_device(
+    "sim",
+    example="sim[?script=hold|push|palpate&speed=M_PER_S]",
+    options=("script", "speed"),
+    needs_address=False,
+    check=check_simulated,
+)(open_simulated)
+register_device("replay", example="replay://FILE.tchi")(open_replay)
+register_transport("udp", example="udp://HOST:PORT", check=check_udp)(UdpTransport)
+register_transport(
+    "serial", example="serial://PATH[?baud=N]", options=("baud",), check=check_serial
+)(SerialTransport)
 
 
 def parse_device_uri(text: str) -> DeviceURI:
@@ -258,7 +177,7 @@ def parse_device_uri(text: str) -> DeviceURI:
     Raises:
         DeviceError: unknown scheme, missing or bad address, unknown or malformed option.
     """
-    _load_builtins()
+    load_entry_points("tchi_web.devices")
     scheme_text, sep, rest = text.partition("://")
     if not sep:
         scheme_text, _, query = text.partition("?")

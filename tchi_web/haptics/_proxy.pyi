@@ -4,7 +4,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-Vec = tuple[float, float, float]
+from tchi_web.core import Vec3
 
 class Kernel:
     """A mesh's arrays held for compiled proxy ticks (built by `MeshIndex`)."""
@@ -21,13 +21,13 @@ class Kernel:
         cell_keys: np.ndarray,
         cell_starts: np.ndarray,
         cell_faces: np.ndarray,
-        origin: Vec,
+        origin: Vec3,
         cell: float,
         dims: tuple[int, int, int],
         max_steps: int,
         /,
     ) -> None: ...
-    def constrain(self, proxy: Sequence[float], x: Sequence[float], /) -> tuple[Vec, list[int]]:
+    def constrain(self, proxy: Sequence[float], x: Sequence[float], /) -> tuple[Vec3, list[int]]:
         """One tick of the proxy towards x (m): the goal (m) and the faces holding it (0-3)."""
     def first_hit(
         self, a: Sequence[float], b: Sequence[float], skip: Sequence[int] = (), /

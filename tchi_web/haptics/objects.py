@@ -24,7 +24,7 @@ from typing import Any, ClassVar, Literal, Protocol, TypeVar
 import numpy as np
 import trimesh
 
-from tchi_web.core import Geometry, TchiError, VecLike
+from tchi_web.core import Geometry, TchiError, Vec3, VecLike
 from tchi_web.haptics.anatomy import ASSETS, Anatomy, load_back
 from tchi_web.haptics.mesh import MeshError, MeshIndex, MeshReport, load_mesh
 from tchi_web.haptics.render import (
@@ -55,7 +55,6 @@ __all__ = [
     "register_object",
 ]
 
-Vec = tuple[float, float, float]
 WALL_HALF_SIZE_M = 0.5
 """A plane wall is drawn as a square of twice this side (m) around the base's centroid."""
 
@@ -110,7 +109,7 @@ class SceneTable:
             self.fail(key, f"must be <= {high}, got {value}")
         return value
 
-    def vector(self, key: str, default: Any = None, *, unit: bool = False) -> Vec:
+    def vector(self, key: str, default: Any = None, *, unit: bool = False) -> Vec3:
         value = self._get(key, default)
         ok = isinstance(value, list | tuple) and len(value) == 3
         if not ok or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value):
@@ -207,7 +206,7 @@ class Renderer(Protocol):
 
     def reset(self, x: VecLike) -> None: ...
 
-    def step(self, x: Vec, v: Vec = (0.0, 0.0, 0.0)) -> Contact: ...
+    def step(self, x: Vec3, v: Vec3 = (0.0, 0.0, 0.0)) -> Contact: ...
 
 
 @dataclass(frozen=True)
@@ -403,7 +402,7 @@ def _wall_quad(wall: PlaneWall, geometry: Geometry) -> tuple[np.ndarray, np.ndar
 
 
 def _wall(
-    table: SceneTable, name: str, key: str, normal: Vec, ramp: Ramp, point: Vec, damping: float
+    table: SceneTable, name: str, key: str, normal: Vec3, ramp: Ramp, point: Vec3, damping: float
 ) -> PlaneWall:
     return checked(
         table,
@@ -412,7 +411,7 @@ def _wall(
     )
 
 
-def _wall_keys(table: SceneTable, ctx: LoadContext) -> tuple[float, Ramp, Vec]:
+def _wall_keys(table: SceneTable, ctx: LoadContext) -> tuple[float, Ramp, Vec3]:
     """The keys a plane and a corner share: damping (N·s/m), ramp, a point on the wall (m)."""
     damping = table.number("damping", ctx.material.damping, low=0.0, high=1e3)
     return damping, parse_ramp(table), table.vector("point", REQUIRED)

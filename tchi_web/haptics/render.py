@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tchi_web.core import ParameterError, VecLike
+from tchi_web.core import ParameterError, Vec3, VecLike
 from tchi_web.haptics.mesh import ON_FACE_M, MeshIndex
 
 __all__ = [
@@ -40,7 +40,6 @@ __all__ = [
     "Tissue",
 ]
 
-Vec = tuple[float, float, float]
 _EPS = 1e-12
 ON_EDGE = 1e-9
 """A barycentric weight this small (dimensionless) puts the proxy on the opposite edge."""
@@ -183,7 +182,7 @@ class Region:
     force stays continuous across the edge.
     """
 
-    centre: Vec
+    centre: Vec3
     radius: float
     factor: float
     name: str = ""
@@ -214,19 +213,19 @@ class Contact:
         face: the mesh face under the proxy, -1 for none or non-mesh objects.
     """
 
-    force: Vec
-    proxy: Vec
+    force: Vec3
+    proxy: Vec3
     in_contact: bool
     depth: float = 0.0
     layer: str = ""
     face: int = -1
 
 
-def _free(x: Vec) -> Contact:
+def _free(x: Vec3) -> Contact:
     return Contact((0.0, 0.0, 0.0), x, False)
 
 
-def _project_half_spaces(x: Vec, planes: list[tuple[Vec, float]]) -> Vec:
+def _project_half_spaces(x: Vec3, planes: list[tuple[Vec3, float]]) -> Vec3:
     """Closest point to x in the intersection of the half-spaces n·q >= o (up to three).
 
     The set is convex, so the projection is unique. A single plane's projection that keeps
@@ -235,7 +234,7 @@ def _project_half_spaces(x: Vec, planes: list[tuple[Vec, float]]) -> Vec:
     """
     tol = ON_FACE_M
 
-    def feasible(q: Vec) -> bool:
+    def feasible(q: Vec3) -> bool:
         return all(n[0] * q[0] + n[1] * q[1] + n[2] * q[2] >= o - tol for n, o in planes)
 
     if feasible(x):
@@ -258,14 +257,14 @@ def _project_half_spaces(x: Vec, planes: list[tuple[Vec, float]]) -> Vec:
     return best
 
 
-def _project_plane(x: Vec, plane: tuple[Vec, float]) -> Vec:
+def _project_plane(x: Vec3, plane: tuple[Vec3, float]) -> Vec3:
     """Closest point to x on the plane n·q = o (n a unit vector)."""
     n, o = plane
     r = o - (n[0] * x[0] + n[1] * x[1] + n[2] * x[2])
     return x[0] + r * n[0], x[1] + r * n[1], x[2] + r * n[2]
 
 
-def _project_equalities(x: Vec, planes: list[tuple[Vec, float]]) -> Vec | None:
+def _project_equalities(x: Vec3, planes: list[tuple[Vec3, float]]) -> Vec3 | None:
     """Closest point to x on the intersection of the planes n·q = o (1 to 3 planes); None when
     two of them are parallel."""
     if len(planes) == 1:
@@ -352,7 +351,7 @@ class ProxyMesh:
         if tissue is not None and self.bone_depth is None:
             raise ParameterError(f"{name}: tissue rendering needs the bone depth of every vertex")
         self.regions = tuple(regions)
-        self.proxy: Vec = (math.nan, math.nan, math.nan)
+        self.proxy: Vec3 = (math.nan, math.nan, math.nan)
         self.faces: list[int] = []
         self.stuck = False
 
@@ -362,7 +361,7 @@ class ProxyMesh:
         self.faces = []
         self.stuck = False
 
-    def _constrain(self, x: Vec) -> tuple[Vec, list[int]]:
+    def _constrain(self, x: Vec3) -> tuple[Vec3, list[int]]:
         """Move the proxy towards x (m) over the surface; returns the goal and its faces (0-3).
 
         One rule moves the proxy, in `MeshIndex`'s compiled kernel: it goes only along
@@ -381,7 +380,7 @@ class ProxyMesh:
         """
         return self.index.kernel.constrain(self.proxy, x)
 
-    def step(self, x: Vec, v: Vec = (0.0, 0.0, 0.0)) -> Contact:
+    def step(self, x: Vec3, v: Vec3 = (0.0, 0.0, 0.0)) -> Contact:
         """Advance the proxy to the device point x (m) with velocity v (m/s)."""
         if self.proxy[0] != self.proxy[0]:  # NaN: first step
             self.reset(x)
@@ -411,7 +410,7 @@ class ProxyMesh:
             self.stuck = False
         return self._contact(x, v, proxy, goal, n, depth, face, weights, normal_force, layer)
 
-    def _weights(self, face: int, q: Vec) -> Vec:
+    def _weights(self, face: int, q: Vec3) -> Vec3:
         """Barycentric weights of q in ``face``, clipped to the triangle."""
         w0, w1, w2 = self.index.barycentric(face, q)
         w0, w1, w2 = max(w0, 0.0), max(w1, 0.0), max(w2, 0.0)
@@ -429,7 +428,7 @@ class ProxyMesh:
         self.proxy = (proxy[0] + _LIFT * n[0], proxy[1] + _LIFT * n[1], proxy[2] + _LIFT * n[2])
         return Contact(force, proxy, True, depth, layer, face)
 
-    def _shaded_normal(self, face: int, weights: Vec, n: Vec) -> Vec:
+    def _shaded_normal(self, face: int, weights: Vec3, n: Vec3) -> Vec3:
         """The force direction with shading: the corner normals of ``face`` interpolated at
         barycentric ``weights`` (unit). On a crease (an edge sharper than the crease angle, or
         an open border), or held by more faces than one, the proxy is on a sharp edge or in a
@@ -451,7 +450,7 @@ class ProxyMesh:
             return f[0], f[1], f[2]
         return nx / norm, ny / norm, nz / norm
 
-    def _hold(self, x: Vec, v: Vec) -> Contact | None:
+    def _hold(self, x: Vec3, v: Vec3) -> Contact | None:
         """The stuck proxy, if x is still inside the static friction cone anchored at it."""
         face = self.faces[-1]
         f = self.index.face_data[face]
@@ -474,7 +473,7 @@ class ProxyMesh:
             return None
         return self._contact(x, v, anchor, foot, n, -dist, face, weights, normal_force, layer)
 
-    def _drag(self, goal: Vec, face: int, normal_force: float) -> Vec:
+    def _drag(self, goal: Vec3, face: int, normal_force: float) -> Vec3:
         """Sliding: the proxy trails the goal on the dynamic friction cone, or sticks again.
 
         The trailing point stays on ``face``; where it would leave the triangle the proxy
@@ -524,8 +523,8 @@ class PlaneWall:
     """
 
     name: str
-    point: Vec
-    normal: Vec
+    point: Vec3
+    normal: Vec3
     ramp: Ramp = field(default_factory=Ramp)
     damping: float = 0.0
 
@@ -536,7 +535,7 @@ class PlaneWall:
     def reset(self, x: VecLike) -> None:
         """Planes keep no state."""
 
-    def step(self, x: Vec, v: Vec = (0.0, 0.0, 0.0)) -> Contact:
+    def step(self, x: Vec3, v: Vec3 = (0.0, 0.0, 0.0)) -> Contact:
         n = self.normal
         depth = self.offset - (n[0] * x[0] + n[1] * x[1] + n[2] * x[2])
         if depth <= 0.0:
@@ -563,7 +562,7 @@ class Corner:
     def reset(self, x: VecLike) -> None:
         """Corners keep no state."""
 
-    def step(self, x: Vec, v: Vec = (0.0, 0.0, 0.0)) -> Contact:
+    def step(self, x: Vec3, v: Vec3 = (0.0, 0.0, 0.0)) -> Contact:
         parts = [wall.step(x, v) for wall in self.walls]
         touching = [c for c in parts if c.in_contact]
         if not touching:
@@ -575,7 +574,7 @@ class Corner:
         return Contact(force, proxy, True, depth, "surface")  # type: ignore[arg-type]
 
 
-def _unit(v: VecLike, name: str) -> Vec:
+def _unit(v: VecLike, name: str) -> Vec3:
     norm = math.sqrt(sum(float(c) ** 2 for c in v))
     if len(v) != 3 or not math.isfinite(norm) or norm == 0.0:
         raise ParameterError(f"{name} must be a finite non-zero 3-vector, got {list(v)}")

@@ -28,11 +28,13 @@ from tchi_web.core import (
     Strategy,
     TchiError,
     TensionLimits,
+    Vec3,
     VecLike,
     feasible_forces,
     forward_kinematics,
     map_force_floats,
 )
+from tchi_web.core.extensions import load_entry_points
 from tchi_web.haptics.anatomy import Anatomy
 from tchi_web.haptics.objects import (
     OBJECT_TYPES,
@@ -46,8 +48,6 @@ from tchi_web.haptics.objects import (
     parse_friction,
 )
 from tchi_web.haptics.render import DEFAULT_MATERIAL, Contact, Material, Region, Tissue
-
-Vec = tuple[float, float, float]
 
 __all__ = [
     "SCENES",
@@ -132,11 +132,11 @@ class HapticStep:
     """
 
     t: float
-    position: Vec
-    proxy: Vec
-    desired: Vec
-    rendered: Vec
-    tensions: Vec
+    position: Vec3
+    proxy: Vec3
+    desired: Vec3
+    rendered: Vec3
+    tensions: Vec3
     feasible: bool
     in_contact: bool
     depth: float = 0.0
@@ -158,7 +158,7 @@ class HapticPipeline:
             obj.renderer.reset(position)
         self._previous = None
 
-    def contact(self, t: float, x: tuple[float, float, float]) -> tuple[Vec, Contact | None, str]:
+    def contact(self, t: float, x: tuple[float, float, float]) -> tuple[Vec3, Contact | None, str]:
         """Every object's contact at time ``t`` (s), fingertip x (m): (desired force N, deepest
         contact or None, its object's name)."""
         if self._previous is None or t <= self._previous[0]:
@@ -187,7 +187,9 @@ class HapticPipeline:
         desired, deepest, name = self.contact(t, x)
         return self.map(t, x, desired, deepest, name)
 
-    def map(self, t: float, x: Vec, desired: Vec, deepest: Contact | None, name: str) -> HapticStep:
+    def map(
+        self, t: float, x: Vec3, desired: Vec3, deepest: Contact | None, name: str
+    ) -> HapticStep:
         """The feasibility filter: `map_force` of ``desired`` with the scene's strategy (on
         floats: `map_force_floats`)."""
         limits = self.scene.limits
@@ -288,6 +290,7 @@ def load_scene(path: str | Path) -> Scene:
 
     objects: list[SceneObject] = []
     for table in root.tables("objects"):
+        load_entry_points("tchi_web.objects")
         kind = table.text("type", REQUIRED, tuple(OBJECT_TYPES))
         cls = OBJECT_TYPES[kind]
         name = table.text("name", kind)

@@ -1,0 +1,273 @@
+"""The simulated device: a user's fingertip and the mechanism, in software.
+
+`FingerPhysics` is the simulated world behind the simulated device and the emulator: a user's
+fingertip (a mass held by a spring-damper towards a target: a dragged point, a trajectory or a
+script) pulled by three cables through motors with gear, pulley and friction, read by quantised
+encoders. `SimulatedDevice` is a `HapticDevice` over it.
+
+Its URI is ``sim`` (options ``?script=hold|push|palpate&speed=M_PER_S``), registered by
+`tchi_web.devices.registry`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from tchi_web.core import (
+    Geometry,
+    HardwareSpec,
+    TensionLimits,
+    Vec3,
+    VecLike,
+    inverse_kinematics,
+)
+from tchi_web.core.model import pose_frame
+from tchi_web.devices.device import DeviceSample, DeviceStatus, HapticDevice, tchi_specs
+from tchi_web.devices.protocol import Fault, Status
+from tchi_web.devices.uri import DeviceError, DeviceURI
+from tchi_web.haptics.scene import Scene
+from tchi_web.haptics.trajectory import palpation_trajectory
+
+__all__ = [
+    "SCRIPTS",
+    "FingerPhysics",
+    "SimulatedDevice",
+    "check_simulated",
+    "open_simulated",
+    "scene_target",
+    "scripted_target",
+]
+
+SCRIPTS = ("hold", "push", "palpate")
+"""What the simulated user does: hold still, the paper's Figure 7 push, palpate the back."""
+
+
+def scripted_target(
+    script: str,
+    start: VecLike,
+    *,
+    speed: float = 0.05,
+    trajectory: tuple[np.ndarray, np.ndarray] | None = None,
+    repeat: bool = False,
+) -> Callable[[float], Vec3]:
+    """A target motion for the simulated finger: t (s) -> position (m).
+
+    ``hold``: stay at the start. ``push``: the paper's Figure 7 experiment, moving +y at
+    ``speed`` m/s with small unintended x/z motion (2 mm, 1 mm). ``trajectory``: follow
+    (t, positions) arrays, holding the last point, or starting again from the first when
+    ``repeat`` (for a closed path, such as the palpation session).
+    """
+    s0: Vec3 = (float(start[0]), float(start[1]), float(start[2]))
+    if script == "hold":
+        return lambda t: s0
+    if script == "push":
+
+        def push(t: float) -> Vec3:
+            return (
+                s0[0] + 0.002 * math.sin(2.1 * t),
+                s0[1] + speed * t,
+                s0[2] + 0.001 * math.sin(3.3 * t + 0.5),
+            )
+
+        return push
+    if script == "trajectory" and trajectory is not None:
+        times, points = trajectory
+        duration = float(times[-1] - times[0])
+
+        def follow(t: float) -> Vec3:
+            if repeat and duration > 0.0:
+                t = times[0] + (t - times[0]) % duration
+            x, y, z = (float(np.interp(t, times, points[:, k])) for k in range(3))
+            return x, y, z
+
+        return follow
+    raise DeviceError(f"unknown script {script!r}: use hold, push or palpate")
+
+
+class FingerPhysics:
+    """The simulated user and mechanism: finger mass on a spring to a target, three cables.
+
+    Args:
+        geometry, hardware: the TCHI.
+        limits: the mechanism's own tension limits (commands are clamped to them).
+        start: initial fingertip, m.
+        target: t -> where the user wants the finger, m.
+        finger_mass: kg; finger_stiffness: N/m; finger_damping: N·s/m (the user's hold).
+        friction_n: Coulomb friction of each cable's transmission, N.
+        substep: integration step, s.
+    """
+
+    def __init__(
+        self,
+        geometry: Geometry,
+        hardware: HardwareSpec,
+        limits: TensionLimits,
+        start: VecLike,
+        target: Callable[[float], Vec3],
+        *,
+        finger_mass: float = 0.15,
+        finger_stiffness: float = 300.0,
+        finger_damping: float = 8.0,
+        friction_n: float = 0.03,
+        substep: float = 5e-4,
+    ):
+        self.geometry, self.hardware, self.limits = geometry, hardware, limits
+        self.x = np.array(start, dtype=float)
+        self.v = np.zeros(3)
+        self.t = 0.0
+        self.target = target
+        self.m, self.k, self.b = finger_mass, finger_stiffness, finger_damping
+        self.friction = friction_n
+        self.substep = substep
+        self.applied = np.full(3, limits.t_min)
+        self.home = np.asarray(hardware.home_lengths_m)
+        self._held: Vec3 | None = None
+
+    def set_tensions(self, tensions: VecLike) -> bool:
+        """Apply commanded tensions, clamped to the mechanism's limits; True if clamped."""
+        t = np.asarray(tensions, dtype=float)
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            self.applied = np.full(3, self.limits.t_min)
+            return True
+        clamped = np.clip(t, self.limits.t_min, self.limits.t_max)
+        self.applied = clamped
+        return bool(np.any(clamped != t))
+
+    def hold_target(self, position: VecLike | None) -> None:
+        """Override the scripted target with a fixed point (a drag), or None to release."""
+        self._held = (
+            None
+            if position is None
+            else (float(position[0]), float(position[1]), float(position[2]))
+        )
+
+    def step(self, dt: float) -> None:
+        """Integrate the finger for dt seconds (semi-implicit Euler in substeps, on floats)."""
+        n = max(1, math.ceil(dt / self.substep - 1e-9))
+        h = dt / n
+        x, v = self.x.tolist(), self.v.tolist()
+        t1, t2, t3 = self.applied.tolist()
+        m, k, b, fc = self.m, self.k, self.b, self.friction
+        for _ in range(n):
+            self.t += h
+            goal = self._held if self._held is not None else self.target(self.t)
+            u = pose_frame(self.geometry, x[0], max(x[1], 1e-3), x[2])[3:]
+            # dL_i/dt = -u_i·v (eq. 9); transmission friction resists the cable's motion.
+            felt = []
+            for i, ti in enumerate((t1, t2, t3)):
+                rate = -(u[3 * i] * v[0] + u[3 * i + 1] * v[1] + u[3 * i + 2] * v[2])
+                felt.append(max(ti + fc * math.tanh(rate / 0.005), 0.0))
+            for j in range(3):
+                cable = u[j] * felt[0] + u[3 + j] * felt[1] + u[6 + j] * felt[2]
+                v[j] += h * (cable + k * (goal[j] - x[j]) - b * v[j]) / m
+                x[j] += h * v[j]
+            if x[1] < 0.01:  # the finger cannot pass the base plane
+                x[1], v[1] = 0.01, max(v[1], 0.0)
+        self.x, self.v = np.array(x), np.array(v)
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return inverse_kinematics(self.geometry, self.x)
+
+    @property
+    def counts(self) -> tuple[int, int, int]:
+        c = self.hardware.counts_from_lengths(self.lengths)
+        return int(c[0]), int(c[1]), int(c[2])
+
+
+class SimulatedDevice(HapticDevice):
+    """A TCHI simulated in-process: the servo loop advances its world by one period a tick."""
+
+    def __init__(
+        self,
+        geometry: Geometry,
+        hardware: HardwareSpec,
+        limits: TensionLimits,
+        physics: FingerPhysics,
+        rate_hz: float = 1000.0,
+    ):
+        self.geometry, self.hardware, self.physics = geometry, hardware, physics
+        self.specs = tchi_specs("simulated TCHI", geometry, hardware, limits, rate_hz)
+        self._status = DeviceStatus()
+        self._seq = 0
+        self._last_command = 0.0
+
+    def open(self) -> None:
+        self.physics.set_tensions([self.specs.limits.t_min] * 3)
+
+    def close(self) -> None:
+        self.physics.set_tensions([self.specs.limits.t_min] * 3)
+
+    def read(self) -> DeviceSample:
+        p = self.physics
+        counts = p.counts
+        lengths = self.hardware.lengths_from_counts(counts)
+        self._seq += 1
+        return DeviceSample(
+            t=time.monotonic(),
+            seq=self._seq,
+            counts=counts,
+            lengths=tuple(lengths.tolist()),
+            applied=tuple(p.applied.tolist()),
+            status=Status.ENABLED | Status.CALIBRATED,
+            faults=Fault.NONE,
+            command_age_s=p.t - self._last_command,
+        )
+
+    def command(self, tensions: VecLike) -> None:
+        self.physics.set_tensions(tensions)
+        self._last_command = self.physics.t
+
+    @property
+    def status(self) -> DeviceStatus:
+        return self._status
+
+    def advance(self, dt: float) -> None:
+        self.physics.step(dt)
+
+    def set_target(self, position: VecLike | None) -> None:
+        self.physics.hold_target(position)
+
+    def set_geometry(self, geometry: Geometry) -> None:
+        self.geometry = self.physics.geometry = geometry
+
+    def place_finger(self, position: VecLike) -> None:
+        self.physics.x = np.array([float(c) for c in position[:3]])
+        self.physics.v[:] = 0.0
+
+
+def scene_target(
+    script: str, scene: Scene, *, speed: float = 0.05, rate_hz: float = 1000.0
+) -> Callable[[float], Vec3]:
+    """The simulated user's target motion for a script in a scene: t (s) -> position (m).
+
+    ``palpate`` is the scripted palpation session on the scene's back
+    (`palpation_trajectory`), repeated for as long as the device runs; the other scripts are
+    those of `scripted_target`, from the scene's start.
+    """
+    if script != "palpate":
+        return scripted_target(script, scene.start, speed=speed)
+    if scene.anatomy is None:
+        raise DeviceError("the palpate script needs a scene with the back")
+    trajectory = palpation_trajectory(scene.anatomy, rate_hz=rate_hz)
+    return scripted_target("trajectory", scene.start, trajectory=trajectory, repeat=True)
+
+
+def check_simulated(uri: DeviceURI) -> None:
+    """Check a ``sim`` URI's options (the script and its speed, m/s)."""
+    script = uri.options.get("script", "hold")
+    if script not in SCRIPTS:
+        raise uri.fail(f"unknown script {script!r}: use {', '.join(SCRIPTS)}")
+    uri.number("speed", 0.05, "m/s")
+
+
+def open_simulated(uri: DeviceURI, scene: Scene, rate_hz: float) -> HapticDevice:
+    """The ``sim`` device for a scene: the simulated finger follows the URI's script."""
+    g, hw, lim = scene.geometry, scene.hardware, scene.limits
+    script = uri.options.get("script", "hold")
+    target = scene_target(script, scene, speed=uri.number("speed", 0.05, "m/s"), rate_hz=rate_hz)
+    return SimulatedDevice(g, hw, lim, FingerPhysics(g, hw, lim, scene.start, target), rate_hz)
