@@ -62,8 +62,8 @@ def start_app() -> tuple[TchiApp, int]:
 def loop_figures(app: TchiApp, seconds: float, window: float | None = None) -> dict[str, float]:
     """Sleep ``seconds``, then the loop's figures over the last ``window`` s (default: those)."""
     time.sleep(seconds)
-    periods = app.loop.recent_periods(window or seconds)
-    jitter = np.abs(periods - app.loop.period) * 1e3
+    periods = app.station.loop.recent_periods(window or seconds)
+    jitter = np.abs(periods - app.station.loop.period) * 1e3
     return {
         "rate_hz": (len(periods)) / periods.sum(),
         "jitter_p50_ms": float(np.percentile(jitter, 50)),
@@ -186,8 +186,8 @@ def main() -> None:
     finally:
         app.stop()
     print(
-        f"app on {app.scene.title}, simulated fingertip palpating; loop targets: rate within "
-        "1% of 1 kHz, under 0.1% of periods over 2 ms"
+        f"app on {app.station.scene.title}, simulated fingertip palpating; loop targets: rate "
+        "within 1% of 1 kHz, under 0.1% of periods over 2 ms"
     )
     phases = [("0 clients", alone), (f"{args.clients} clients", crowded)]
     if isinstance(browser, dict):

@@ -5,7 +5,7 @@
 Makes a ``--minutes`` long 1 kHz session of the scripted palpation with ``tchi-web simulate``
 (600,000 rows for 10 minutes; the time it takes is reported), and with ``--hour`` a 60-minute one
 (the 10-minute rows six times over, the clock running on: opening and seeking do not depend on
-what the rows hold). For each session:
+what the rows hold). For each review:
 
 1. Open to the first frame's data: the header, mapping the rows, the scene and the display and
    read-out of the first row (target under 1 s), from disk (the file's pages dropped from the
@@ -15,11 +15,11 @@ what the rows hold). For each session:
    the file.
 2. Seek: the server's work for one scrub to a random time (the row, the display, the read-out)
    over 1000 seeks, median and 99th percentile (target under 20 ms).
-3. Plot decimation: the three Figure 7 plots, min/max per pixel, of the whole session and of a
+3. Plot decimation: the three Figure 7 plots, min/max per pixel, of the whole review and of a
    10 s range.
 4. Memory: RSS growth from before opening to after the first frame's data, against the file's
    size (target under 3x).
-5. Exports: CSV and MCAP of the whole session, and the HTML replay of 10 s at 15 frames per s.
+5. Exports: CSV and MCAP of the whole review, and the HTML replay of 10 s at 15 frames per s.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tchi_web.app.viewer import Session, export_html, plot_curves, trail
+from tchi_web.app.viewer import Review, export_html, plot_curves, trail
 from tchi_web.devices.recording import MAGIC, read_recording
 from tchi_web.devices.review import export_mcap
 
@@ -44,20 +44,20 @@ def rss_bytes() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def first_frame(path: Path) -> Session:
+def first_frame(path: Path) -> Review:
     """What the viewer sends first: the scene and the recording at its first row."""
-    session = Session.open(path)
-    session.display(0)
-    session.readout(0)
-    return session
+    review = Review.open(path)
+    review.display(0)
+    review.readout(0)
+    return review
 
 
-def whole_page(session: Session) -> None:
+def whole_page(review: Review) -> None:
     """What follows the first frame: the events, the three plots decimated and the trail."""
-    session.__dict__.pop("events", None)  # found again, not cached
-    len(session.events)
-    plot_curves(session, 0.0, session.duration_s)
-    trail(session, session.rows(0.0, session.duration_s))
+    review.__dict__.pop("events", None)  # found again, not cached
+    len(review.events)
+    plot_curves(review, 0.0, review.duration_s)
+    trail(review, review.rows(0.0, review.duration_s))
 
 
 def read_everything(path: Path) -> int:
@@ -91,16 +91,16 @@ def report(path: Path, label: str, folder: Path) -> None:
     drop_cache(path)
     before = rss_bytes()
     t0 = time.perf_counter()
-    session = first_frame(path)
+    review = first_frame(path)
     cold_first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    whole_page(session)
+    whole_page(review)
     cold_rest = time.perf_counter() - t0
     grown = rss_bytes() - before
     warm_first = timed(lambda: first_frame(path), 3)
-    warm_rest = timed(lambda: whole_page(session), 3)
+    warm_rest = timed(lambda: whole_page(review), 3)
     baseline = timed(lambda: (read_everything(path), whole_page(first_frame(path))), 1)
-    print(f"rows {len(session.t):,}, {session.duration_s:.0f} s, {len(session.events):,} events")
+    print(f"rows {len(review.t):,}, {review.duration_s:.0f} s, {len(review.events):,} events")
     print(
         f"open to the first frame's data: {1e3 * cold_first:.0f} ms from disk, "
         f"{1e3 * warm_first:.0f} ms cached (target < 1000 ms)"
@@ -114,24 +114,24 @@ def report(path: Path, label: str, folder: Path) -> None:
     print(f"memory: RSS grew {grown / 1e6:.1f} MB = {grown / size:.2f}x the file (target < 3x)")
     rng = np.random.default_rng(1)
     costs = []
-    for t in rng.uniform(0.0, session.duration_s, 1000):
+    for t in rng.uniform(0.0, review.duration_s, 1000):
         t0 = time.perf_counter()
-        k = session.row_at(float(t))
-        session.display(k)
-        session.readout(k)
+        k = review.row_at(float(t))
+        review.display(k)
+        review.readout(k)
         costs.append(time.perf_counter() - t0)
     ms = 1e3 * np.array(costs)
     print(
         f"seek: median {np.median(ms):.3f} ms, p99 {np.percentile(ms, 99):.3f} ms, "
         f"max {ms.max():.3f} ms (target < 20 ms)"
     )
-    whole = timed(lambda: plot_curves(session, 0.0, session.duration_s), 3)
-    ten = timed(lambda: plot_curves(session, 100.0, 110.0), 3)
+    whole = timed(lambda: plot_curves(review, 0.0, review.duration_s), 3)
+    ten = timed(lambda: plot_curves(review, 100.0, 110.0), 3)
     print(
-        f"plot decimation (3 plots x 3 series, 400 px): whole session {1e3 * whole:.1f} ms, "
+        f"plot decimation (3 plots x 3 series, 400 px): whole review {1e3 * whole:.1f} ms, "
         f"a 10 s range {1e3 * ten:.2f} ms"
     )
-    rec = session.recording
+    rec = review.recording
     out = folder / f"{path.stem}.csv"
     t_csv = timed(lambda: rec.to_csv(out))
     print(f"export CSV: {t_csv:.1f} s, {out.stat().st_size / 1e6:.0f} MB")
@@ -148,7 +148,7 @@ def report(path: Path, label: str, folder: Path) -> None:
         f"({messages / t_mcap / 1e3:.0f} k messages/s)"
     )
     out = folder / f"{path.stem}.html"
-    t_html = timed(lambda: export_html(session, out, 100.0, 110.0))
+    t_html = timed(lambda: export_html(review, out, 100.0, 110.0))
     print(
         f"export HTML replay of 10 s at 15 fps: {t_html:.1f} s, {out.stat().st_size / 1e6:.1f} MB"
     )
@@ -158,7 +158,7 @@ def report(path: Path, label: str, folder: Path) -> None:
 
 
 def hour_from(ten: Path, out: Path) -> None:
-    """A 60-minute session: the 10-minute rows six times, the clock running on."""
+    """A 60-minute review: the 10-minute rows six times, the clock running on."""
     rec = read_recording(ten)
     raw = ten.read_bytes()
     header = raw[: len(raw) - len(rec) * rec.data.itemsize]
@@ -200,7 +200,7 @@ def main() -> None:
         )
         spent = time.perf_counter() - t0
         print(
-            f"tchi-web simulate: {seconds:g} s of session in {spent:.1f} s "
+            f"tchi-web simulate: {seconds:g} s of review in {spent:.1f} s "
             f"({seconds / spent:.1f}x real time)"
         )
     report(ten, f"{args.minutes:g}-minute session", folder)

@@ -811,14 +811,14 @@ def _serve(args: argparse.Namespace, command: str = "serve", **options: Any) -> 
         ),
     )
     app.start()
-    print(f"tchi-web serving {app.scene.title} at {app.url}", flush=True)
+    print(f"tchi-web serving {app.station.scene.title} at {app.url}", flush=True)
     if app.trainer is not None:
         print(f"training results: {app.trainer.store.url}", flush=True)
-    print(f"instructor token: {app.token}", flush=True)
+    print(f"instructor token: {app.station.token}", flush=True)
     while not done.wait(0.2):
-        if app.loop.stats.link_lost:
+        if app.station.loop.stats.link_lost:
             print(
-                f"tchi-web {command}: device link lost ({app.loop.stats.message}); cables "
+                f"tchi-web {command}: device link lost ({app.station.loop.stats.message}); cables "
                 "commanded to t_min",
                 file=sys.stderr,
             )
@@ -954,14 +954,14 @@ def _view_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _view(args: argparse.Namespace) -> int:
-    from tchi_web.app.viewer import SessionViewer
+    from tchi_web.app.viewer import RecordingViewer
 
     if len(args.files) > 2:
         raise UsageError("tchi-web view: give at most two recordings (one and its comparison)")
     viewer, done = _listening(
         "view",
         args,
-        lambda: SessionViewer(
+        lambda: RecordingViewer(
             args.files,
             recordings=args.recordings,
             host=args.host,
@@ -970,7 +970,7 @@ def _view(args: argparse.Namespace) -> int:
         ),
     )
     for path in viewer.paths:
-        warning = viewer.session(path).recording.warning
+        warning = viewer.review(path).recording.warning
         if warning:
             print(f"tchi-web view: {warning}", file=sys.stderr)
     print(f"tchi-web viewing {', '.join(args.files) or viewer.folder} at {viewer.url}", flush=True)
@@ -1025,11 +1025,11 @@ def _export(args: argparse.Namespace) -> int:
         n = export_mcap(recording, args.mcap, t0 + a, t0 + b, events=events)
         print(f"{n} messages ({a:.3f}-{min(b, duration):.3f} s) -> {args.mcap}")
     else:
-        from tchi_web.app.viewer import Session, export_html
+        from tchi_web.app.viewer import Review, export_html
 
         if not (math.isfinite(args.fps) and 1 <= args.fps <= 60):
             raise UsageError(f"tchi-web export: --fps must be 1..60, got {args.fps:g}")
-        frames = export_html(Session.open(args.file), args.html, a, b, fps=args.fps)
+        frames = export_html(Review.open(args.file), args.html, a, b, fps=args.fps)
         print(f"{frames} frames ({a:.3f}-{min(b, duration):.3f} s) -> {args.html}")
     return 0
 

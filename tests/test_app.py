@@ -87,26 +87,31 @@ def test_lx_typed_in_the_page_moves_b1(browser, app):
     try:
         lx.fill("1.0")
         lx.press("Enter")
-        wait_for(lambda: app.scene.geometry.lx == pytest.approx(1.0), what="Lx = 1.0 on the server")
+        wait_for(
+            lambda: app.station.scene.geometry.lx == pytest.approx(1.0),
+            what="Lx = 1.0 on the server",
+        )
         wait_for(
             lambda: abs(node_position(page, "/tchi/base/B1")[0] + 1.0) < 1e-9,
             what="B1 at x = -1.0 in the page",
         )
     finally:
-        app.set_geometry(1.2, 1.2)
+        app.station.set_geometry(1.2, 1.2)
         app.sync_widgets()
     page.close()
 
 
 def test_two_pages_see_the_same_fingertip(browser, app):
     a, b = open_page(browser, app.url), open_page(browser, app.url)
-    mark = app.scene.anatomy.landmarks["T4"]
+    mark = app.station.scene.anatomy.landmarks["T4"]
     target = np.array(mark["skin"]) + 0.04 * np.array(mark["normal"])
     app.set_fingertip(target)
-    wait_for(lambda: np.linalg.norm(app.loop.state.step.position - target) < 0.002, what="finger")
+    wait_for(
+        lambda: np.linalg.norm(app.station.loop.state.step.position - target) < 0.002, what="finger"
+    )
 
     def both_follow():
-        here = np.asarray(app.loop.state.step.position)
+        here = np.asarray(app.station.loop.state.step.position)
         pa, pb = node_position(a, "/tchi/fingertip"), node_position(b, "/tchi/fingertip")
         return np.linalg.norm(pa - here) < 2e-3 and np.linalg.norm(pb - here) < 2e-3
 
@@ -127,20 +132,22 @@ def drag_target(page, position):
 
 
 def test_dragging_the_hand_moves_the_finger_for_instructors_only(browser, app):
-    mark = app.scene.anatomy.landmarks["T9"]
+    mark = app.station.scene.anatomy.landmarks["T9"]
     goal = np.array(mark["skin"]) + 0.05 * np.array(mark["normal"])
     viewer = open_page(browser, app.url)
-    before = tuple(app.loop.target)
+    before = tuple(app.station.loop.target)
     drag_target(viewer, goal)
     viewer.get_by_text("Unlock the instructor role to move the fingertip.").wait_for(timeout=60000)
-    assert tuple(app.loop.target) == before
+    assert tuple(app.station.loop.target) == before
     viewer.close()  # two live pages in one software-WebGL chromium slow each other down
     instructor = open_page(browser, app.url)
     unlock(instructor)
     drag_target(instructor, goal)
-    wait_for(lambda: np.allclose(app.loop.target, goal), what="the hand at the dragged point")
     wait_for(
-        lambda: np.linalg.norm(np.array(app.loop.state.step.position) - goal) < 0.003,
+        lambda: np.allclose(app.station.loop.target, goal), what="the hand at the dragged point"
+    )
+    wait_for(
+        lambda: np.linalg.norm(np.array(app.station.loop.state.step.position) - goal) < 0.003,
         what="the simulated finger following the hand",
     )
     instructor.close()
@@ -150,14 +157,14 @@ def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_ov
     """The README's first command shows live forces: on the back the default device is the
     scripted palpation session; a drag takes the hand, "Resume" gives it back."""
     live = TchiApp(SCENES / "back.toml", port=free_port(), instructor_token=TOKEN)
-    assert live.device == "sim?script=palpate"
+    assert live.station.device == "sim?script=palpate"
     live.start()
     try:
-        wait_for(lambda: live.loop.state is not None, what="the loop's first state")
+        wait_for(lambda: live.station.loop.state is not None, what="the loop's first state")
         seen = []
         deadline = time.monotonic() + 2.5  # s: a press, then the move to the next site
         while time.monotonic() < deadline:
-            st = live.loop.state
+            st = live.station.loop.state
             seen.append((st.step.position, st.step.in_contact, np.linalg.norm(st.step.rendered)))
             time.sleep(0.05)
         travel = np.ptp(np.array([s[0] for s in seen]), axis=0).max()
@@ -169,18 +176,20 @@ def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_ov
         page.wait_for_timeout(1500)  # the client fades the scene in (a picture for the docs)
         page.screenshot(path=str(SHOTS / "app_live.png"))
         unlock(page)
-        mark = live.scene.anatomy.landmarks["T9"]
+        mark = live.station.scene.anatomy.landmarks["T9"]
         goal = np.array(mark["skin"]) + 0.05 * np.array(mark["normal"])
         drag_target(page, goal)
         wait_for(
-            lambda: np.linalg.norm(np.array(live.loop.state.step.position) - goal) < 0.003,
+            lambda: np.linalg.norm(np.array(live.station.loop.state.step.position) - goal) < 0.003,
             what="the finger held at the dragged point",
         )
         time.sleep(1.0)
-        assert np.linalg.norm(np.array(live.loop.state.step.position) - goal) < 0.003  # it stays
+        assert (
+            np.linalg.norm(np.array(live.station.loop.state.step.position) - goal) < 0.003
+        )  # it stays
         page.get_by_role("button", name="Resume the scripted session").click(timeout=90000)
         wait_for(
-            lambda: np.linalg.norm(np.array(live.loop.state.step.position) - goal) > 0.02,
+            lambda: np.linalg.norm(np.array(live.station.loop.state.step.position) - goal) > 0.02,
             what="the script taking the hand again",
         )
         page.close()
@@ -203,7 +212,7 @@ def test_a_viewer_without_the_token_cannot_change_parameters(browser, app):
     lx.fill("0.5", force=True)
     lx.press("Enter")
     time.sleep(1.0)
-    assert app.scene.geometry.lx == 1.2
+    assert app.station.scene.geometry.lx == 1.2
     wait_for(lambda: lx.input_value() == "1.2", what="the viewer's Lx put back")
     wrong = input_for(page, "Instructor token")
     wrong.fill("not-the-token")
@@ -263,11 +272,13 @@ def test_serve_bad_arguments(cli):
 
 def test_a_departed_instructor_is_forgotten(browser, app):
     """The role belongs to a connection: when the page goes, so do its role and its panels."""
-    before = set(app.instructors)
+    before = set(app.station.instructors)
     page = open_page(browser, app.url)
     unlock(page)
-    (client_id,) = wait_for(lambda: app.instructors - before, what="the role granted")
+    (client_id,) = wait_for(lambda: app.station.instructors - before, what="the role granted")
     assert client_id in app.panels
     page.close()
-    wait_for(lambda: client_id not in app.instructors, what="the departed instructor dropped")
+    wait_for(
+        lambda: client_id not in app.station.instructors, what="the departed instructor dropped"
+    )
     assert client_id not in app.panels

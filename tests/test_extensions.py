@@ -130,7 +130,7 @@ def test_a_panel_and_an_object_type_in_the_browser(examples, tmp_path, browser):
         shown = page.get_by_text(re.compile(r"Fingertip height y = 0\.\d{3} m"))
         shown.wait_for(timeout=30000)
         y = float(shown.inner_text().split("=")[1].removesuffix(" m"))
-        assert y == pytest.approx(app.loop.state.step.position[1], abs=0.002)
+        assert y == pytest.approx(app.station.loop.state.step.position[1], abs=0.002)
         page.close()
         wait_for(lambda: not app.panels, what="the departed page's panels dropped")
     finally:

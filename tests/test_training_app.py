@@ -46,8 +46,8 @@ def test_a_student_trains_by_clicking_and_sees_feedback(browser, trainer_app):
     page.get_by_text("find the stiffer region").wait_for(timeout=60000)
     first = trainer.session.trial
     assert first.difference == pytest.approx(0.6)  # obvious first
-    assert app.scene.regions[0].name == first.site
-    wait_for(lambda: app.loop.state is not None, what="the loop")
+    assert app.station.scene.regions[0].name == first.site
+    wait_for(lambda: app.station.loop.state is not None, what="the loop")
     site_button(page, first.site).click(timeout=60000)
     page.get_by_text(f"Correct: the region was at {first.site}").wait_for(timeout=60000)
     assert tuple(trainer.markers[first.site].color) == TRUTH_GREEN
@@ -63,7 +63,7 @@ def test_a_student_trains_by_clicking_and_sees_feedback(browser, trainer_app):
     page.screenshot(path=str(SHOTS / "training_feedback.png"))
     assert trainer.phase == "feedback"  # it waits for the true site to be palpated, or Next
     # The student palpates the true site: the hand presses it, the trial moves on by itself.
-    mark = app.scene.anatomy.sites[second.site]
+    mark = app.station.scene.anatomy.sites[second.site]
     press = np.array(mark["skin"]) - 0.006 * np.array(mark["normal"])
     app.set_fingertip(press)
     wait_for(lambda: trainer.phase in ("waiting", "trial"), timeout=30, what="palpated: next")
@@ -73,19 +73,19 @@ def test_a_student_trains_by_clicking_and_sees_feedback(browser, trainer_app):
     trials = trainer.store.trials_of(rows[0].id)
     assert [t.correct for t in trials] == [True, False] and trials[1].answer == wrong
     # the session's recording holds the trials and the answers, for the viewer's events
-    notes = [(n["kind"], n.get("site")) for n in read_notes(app.recording)]
+    notes = [(n["kind"], n.get("site")) for n in read_notes(app.station.recording)]
     assert notes[:4] == [
         ("trial", first.site),
         ("answer", first.site),
         ("trial", second.site),
         ("answer", wrong),
     ]
-    events = find_events(read_recording(app.recording))
+    events = find_events(read_recording(app.station.recording))
     assert [e.kind for e in events if e.kind in ("trial", "answer")][:4] == ["trial", "answer"] * 2
     page.get_by_role("button", name="Stop the session").click(timeout=60000)
     page.get_by_text("Session finished").wait_for(timeout=60000)
     page.get_by_text("Your results").wait_for(timeout=60000)
-    assert app.scene.regions == []
+    assert app.station.scene.regions == []
 
 
 def test_a_student_who_leaves_ends_the_session_with_what_was_answered(browser, trainer_app):
@@ -101,7 +101,7 @@ def test_a_student_who_leaves_ends_the_session_with_what_was_answered(browser, t
     (row,) = trainer.store.sessions_of("carol")
     assert row.finished is not None and row.trials == 1 and row.accuracy == 1.0
     assert row.weber is None  # one answer says nothing of a threshold
-    assert trainer_app.scene.regions == []
+    assert trainer_app.station.scene.regions == []
 
 
 def test_the_dashboard_is_for_instructors_and_draws_the_learning_curves(browser, trainer_app):

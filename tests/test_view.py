@@ -60,13 +60,15 @@ def screenshot(page, name: str) -> np.ndarray:
 def test_each_paper_example_opens_on_the_device_view(k):
     """Opens in the Device view: the whole base triangle inside the visible canvas."""
     app = TchiApp(SCENES / f"paper_example_{k}.toml", port=free_port(), instructor_token=TOKEN)
-    pose = camera_pose(app.view.default_view, app.scene, np.asarray(app.scene.start))
+    pose = camera_pose(
+        app.view.default_view, app.station.scene, np.asarray(app.station.scene.start)
+    )
     assert app.view.default_view == "Device"
-    for b in app.scene.geometry.base_points:
+    for b in app.station.scene.geometry.base_points:
         x, y = project(b, pose)
         assert 20 < x < CANVAS - 20 and 20 < y < H - 20, (b, x, y)
     edges = np.linalg.norm(
-        np.diff([project(b, pose) for b in app.scene.geometry.base_points], axis=0), axis=1
+        np.diff([project(b, pose) for b in app.station.scene.geometry.base_points], axis=0), axis=1
     )
     assert edges.min() > 150  # px: seen with depth, not end-on
     app.server.stop()
@@ -76,10 +78,10 @@ def test_the_base_is_drawn_where_the_device_view_puts_it(browser):
     app = TchiApp(SCENES / "paper_example_2.toml", port=free_port(), instructor_token=TOKEN)
     app.start()
     try:
-        pose = camera_pose("Device", app.scene, np.asarray(app.scene.start))
+        pose = camera_pose("Device", app.station.scene, np.asarray(app.station.scene.start))
         page = open_page(browser, app.url, sharp=True)
         image = screenshot(page, "default_paper_example_2.png")
-        base = app.scene.geometry.base_points
+        base = app.station.scene.geometry.base_points
         for a, b in ((0, 1), (1, 2), (2, 0)):
             mid = project((base[a] + base[b]) / 2, pose)
             blue = image[..., 2] - image[..., 0]
@@ -93,16 +95,22 @@ def test_the_base_is_drawn_where_the_device_view_puts_it(browser):
 
 def test_the_back_at_its_default_view(browser, back_app):
     app = back_app
-    pose = camera_pose(app.view.default_view, app.scene, np.asarray(app.scene.start))
+    pose = camera_pose(
+        app.view.default_view, app.station.scene, np.asarray(app.station.scene.start)
+    )
     assert app.view.default_view == "Student"
     # A typed 1 N force along the screen's up (the head), so its arrow lies across the view.
-    app.set_force(
+    app.station.set_force(
         source="typed",
         typed=tuple(pose.up),
-        strategy=app.scene.strategy,
+        strategy=app.station.scene.strategy,
         show_force_set=False,
     )
-    wait_for(lambda: app.display is not None and np.allclose(app.display.desired, pose.up))
+    wait_for(
+        lambda: (
+            app.station.display is not None and np.allclose(app.station.display.desired, pose.up)
+        )
+    )
     app.view.show_labels(False)  # the labels toggle: the arrow runs along the midline's labels
     page = open_page(browser, app.url, sharp=True)
     image = screenshot(page, "default_back.png")
@@ -112,7 +120,7 @@ def test_the_back_at_its_default_view(browser, back_app):
     skin = (r > 120) & (r - b > 35) & (r > g) & (g > b)
     assert skin.mean() > 0.15, f"the back covers only {skin.mean():.0%} of the view"
     # The thimble at the fingertip: at least a 12 px disc of its yellow.
-    tip = np.asarray(app.display.position)
+    tip = np.asarray(app.station.display.position)
     assert near(image, project(tip, pose), 16, YELLOW, 70) >= 113  # a 12 px disc
     # A 1 N arrow (orange, 6 cm) is clearly visible along its length.
     end = tip + app.view.arrow_m_per_n * np.asarray(pose.up)
@@ -139,7 +147,7 @@ def test_the_back_at_its_default_view(browser, back_app):
         app.view.cables.visible = True
     changed = np.any(np.abs(image - without) > 40, axis=2)
     ys, xs = np.mgrid[0:H, 0:W]
-    for base in app.scene.geometry.base_points:
+    for base in app.station.scene.geometry.base_points:
         widths = []
         for s in np.linspace(0.08, 0.3, 6):
             x, y = project(tip + s * (base - tip), pose)
@@ -177,9 +185,9 @@ def test_the_view_buttons_frame_each_browser(browser, back_app):
         for _ in range(100):
             clients = [c for k, c in back_app.server.get_clients().items() if k in before]
             camera = clients[-1].camera
-            display = back_app.display
-            fingertip = np.asarray(display.position if display else back_app.scene.start)
-            want = camera_pose("Top", back_app.scene, fingertip)
+            display = back_app.station.display
+            fingertip = np.asarray(display.position if display else back_app.station.scene.start)
+            want = camera_pose("Top", back_app.station.scene, fingertip)
             if np.allclose(camera.look_at, want.look_at, atol=0.05):
                 break
             page.wait_for_timeout(200)

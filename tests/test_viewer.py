@@ -285,7 +285,7 @@ def test_haptic_playback_leads_the_finger_along_the_recorded_path(tmp_path, cli,
 def test_playback_marks_what_the_cables_cannot_render(tmp_path, cli):
     """A path that jumps 8 cm away from the base asks for a force no cable can pull: the
     stretch is listed and marked in the recording of the playback, where the viewer shows it."""
-    from tchi_web.app.viewer import Session
+    from tchi_web.app.viewer import Review
 
     rows = _rows(2000)
     rows["y"][1000:] = 0.33  # m: away from the base plane y = 0
@@ -297,7 +297,7 @@ def test_playback_marks_what_the_cables_cannot_render(tmp_path, cli):
     stretches = run.json()["unrendered"]
     assert stretches and 0.99 <= stretches[0][0] <= 1.05, stretches
     assert f"{len(stretches)} stretches not rendered as asked" in run.out
-    session = Session.open(out)
+    session = Review.open(out)
     marked = [e for e in session.events if e.kind == "unrendered"]
     assert len(marked) == len(stretches)
     t0 = float(session.recording.data["t"][0])
@@ -310,9 +310,9 @@ def test_playback_marks_what_the_cables_cannot_render(tmp_path, cli):
 
 @pytest.fixture(scope="module")
 def viewer(palpation, tmp_path_factory):
-    from tchi_web.app.viewer import SessionViewer
+    from tchi_web.app.viewer import RecordingViewer
 
-    v = SessionViewer(
+    v = RecordingViewer(
         palpation,
         recordings=tmp_path_factory.mktemp("empty"),
         port=free_port(),
@@ -359,8 +359,8 @@ def test_the_viewer_draws_the_recording_at_the_scrubbed_time(browser, viewer, pa
     # the plots: the primary's three curves, the comparison's three and the cursor
     assert all(len(data) == 1 + 3 + 3 + 1 for data in (p.data for p in player.plots))
     # the event list jumps
-    contact = next(e for e in player.session.events if e.kind == "contact start" and e.t > 5)
-    player.event_pick.value = player.event_labels[player.session.events.index(contact) + 1]
+    contact = next(e for e in player.review.events if e.kind == "contact start" and e.t > 5)
+    player.event_pick.value = player.event_labels[player.review.events.index(contact) + 1]
     assert player.cursor == pytest.approx(contact.t)
 
 
@@ -383,7 +383,7 @@ def test_play_advances_at_the_chosen_speed_and_stops_at_the_range_end(
     assert player.cursor == pytest.approx(player.range[1])
     before, at = node_position(page, "/tchi/fingertip"), player.cursor
     player.steps.value = "◀ event"  # as a click on the button: its callback runs
-    earlier = [e.t for e in player.session.events if e.t < at - 1e-9]
+    earlier = [e.t for e in player.review.events if e.t < at - 1e-9]
     assert player.cursor == pytest.approx(earlier[-1]) and player.cursor < at
     wait_for(
         lambda: not np.allclose(node_position(page, "/tchi/fingertip"), before),
@@ -395,15 +395,15 @@ def test_play_advances_at_the_chosen_speed_and_stops_at_the_range_end(
     player.pick.value = "bad.tchi"
     player._open(None)  # type: ignore[arg-type]  # what the Open button calls
     page.get_by_text("bad.tchi: not a tchi-web recording").wait_for(timeout=60000)
-    assert viewer.players and player.session.name == "long.tchi"
+    assert viewer.players and player.review.name == "long.tchi"
     # deleting a recording needs the instructor token
     import shutil
 
-    from tchi_web.app.viewer import Session
+    from tchi_web.app.viewer import Review
 
     copy = tmp_path / "copy.tchi"
     shutil.copy(palpation[1], copy)
-    session, player.session = player.session, Session.open(copy)
+    session, player.review = player.review, Review.open(copy)
     try:
         player._delete(None)  # type: ignore[arg-type]
         assert copy.exists()
@@ -416,7 +416,7 @@ def test_play_advances_at_the_chosen_speed_and_stops_at_the_range_end(
         player._delete(None)  # type: ignore[arg-type]
         assert not copy.exists()
     finally:
-        player.session = session
+        player.review = session
 
 
 def test_the_html_export_replays_in_chromium_from_a_file(browser, tmp_path, cli, palpation):
@@ -461,10 +461,10 @@ def test_the_app_records_its_session_and_opens_it_in_the_viewer(data_dir):
 
 
 def _records_and_opens(app, data_dir):
-    path = app.recording
+    path = app.station.recording
     assert path is not None and path.parent == data_dir / "recordings"
     wait_for(lambda: path.exists() and len(read_recording(path)) > 200, what="rows recorded")
-    app.stop_recording()
+    app.station.stop_recording()
     time.sleep(0.3)  # the loop takes the command within 20 ms
     n = len(read_recording(path))
     time.sleep(0.3)
@@ -478,20 +478,20 @@ def _records_and_opens(app, data_dir):
     with urllib.request.urlopen(url, timeout=10) as response:
         assert response.status == 200
     assert app.viewer is not None and app.viewer.paths[0] == path.resolve()
-    again = app.start_recording()
+    again = app.station.start_recording()
     assert again != path
     wait_for(again.exists, what="the next recording")
 
 
 def test_the_readout_and_the_scene_come_from_the_recording(tmp_path):
-    from tchi_web.app.viewer import Session, _recorded_scene
+    from tchi_web.app.viewer import Review, _recorded_scene
 
     rows = _rows(10)
     rows["fd_y"], rows["in_contact"], rows["object"], rows["layer"] = -1.0, 1, 1, 1
     rows["depth"] = 0.004
     path = tmp_path / "one.tchi"
     _write(path, rows)
-    text = Session.open(path).readout(5)
+    text = Review.open(path).readout(5)
     assert "t = 0.005 s" in text and "touching back (skin), 4.0 mm deep" in text
     assert "L = " in text and "t1 = " in text  # the live force panel's read-out
     scene, note = _recorded_scene({"scene": "back.toml", "limits": {"t_min": 0.5, "t_max": 9}})

@@ -1,37 +1,39 @@
 """The GUI panels of the app: one class per folder of a browser's control panel.
 
 Every browser gets its own instance of each panel class in `DEFAULT_PANELS` (or the ``panels``
-given to `TchiApp`). A panel holds its typed viser handles and answers four calls:
+given to `TchiApp`). A panel is typed against `Host` (what it needs of the app: the station,
+the 3D scene and the viser-side actions), never the app itself. It holds its typed viser
+handles and answers four calls:
 
 - `Panel.add` builds its widgets inside its folder; the widgets that change shared state go in
   ``self.controls`` (disabled until the browser unlocks the instructor role);
-- `Panel.sync` puts the app's shared state back into its widgets (after any change, and after a
+- `Panel.sync` puts the station's state back into its widgets (after any change, and after a
   viewer's refused edit);
-- `Panel.update` shows a `Frame` (read-outs at 5 Hz);
-- `Panel.plot` redraws plots from the app's history (2 Hz).
+- `Panel.update` shows a `Readout` (read-outs at 5 Hz);
+- `Panel.plot` redraws plots from the station's history (2 Hz).
 
-A new panel is one subclass of `Panel` added to the app's panels.
+A new panel is one subclass of `Panel` added to the app's panels, or, from an installed
+package, named by a ``tchi_web.panels`` entry point (`extension_panels`).
 """
 
 from __future__ import annotations
 
-import secrets
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from functools import cached_property
-from typing import TYPE_CHECKING, Any, ClassVar
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import viser
 import viser.uplot
 
-from tchi_web.app.view import VIEWS, Display, View, camera_pose, tension_bar
-from tchi_web.core import STRATEGIES, SingularPoseError, Strategy, TchiError, map_force
-
-if TYPE_CHECKING:
-    from tchi_web.app.server import History, TchiApp
-    from tchi_web.haptics.scene import Scene
+from tchi_web.app.station import QUANTITIES, Display, History, Station
+from tchi_web.app.view import VIEWS, SceneView, View, camera_pose, tension_bar
+from tchi_web.core import STRATEGIES, SingularPoseError, Strategy, TchiError, VecLike, map_force
+from tchi_web.core.extensions import load_entry_points
+from tchi_web.haptics import Scene
 
 __all__ = [
     "DEFAULT_PANELS",
@@ -39,15 +41,17 @@ __all__ = [
     "ExamplesPanel",
     "FingertipPanel",
     "ForcePanel",
-    "Frame",
+    "Host",
     "LegendPanel",
     "LoopPanel",
     "Panel",
     "PlotsPanel",
+    "Readout",
     "RolePanel",
     "SessionsPanel",
     "ViewPanel",
     "WorkspacePanel",
+    "extension_panels",
     "verdict_text",
 ]
 
@@ -57,7 +61,6 @@ SOURCES = {  # what drives the fingertip, by simulated script
     "palpate": "**simulated student** palpating the 12 sites and the midline, over and over "
     "(drag /tchi/target to take the hand)",
 }
-QUANTITIES = ("feasible", "largest force", "inscribed radius", "condition number")
 VERDICT_HOLD_S = 3.0
 """Between touches the force read-out shows the last contact's verdict for this long, s."""
 ARROW_SCALES_M_PER_N = (0.01, 0.02, 0.04, 0.06, 0.1)
@@ -117,12 +120,51 @@ def verdict_text(d: Display, scene: Scene) -> str:
     return "  \n".join(lines)
 
 
-class Frame:
-    """What the panels show at one read-out instant; each text is computed once per frame,
-    however many browsers show it."""
+class Host(Protocol):
+    """What a panel needs of the app (`tchi_web.app.server.TchiApp` is one): the station, the
+    3D scene, and the actions that touch viser."""
 
-    def __init__(self, app: TchiApp, display: Display):
-        self.app, self.display = app, display
+    station: Station
+    view: SceneView
+
+    def refuse(self, event: viser.GuiEvent) -> bool:
+        """True (and the widgets put back) when the edit is not an instructor's."""
+        ...
+
+    def sync_widgets(self) -> None:
+        """Every browser's widgets show the station's state."""
+        ...
+
+    def is_instructor(self, client: viser.ClientHandle | None) -> bool: ...
+
+    def unlock(self, client: viser.ClientHandle, token: str) -> bool:
+        """Unlock the instructor role for ``client`` if ``token`` is right."""
+        ...
+
+    def set_fingertip(self, position: VecLike) -> None: ...
+
+    def set_arrow_scale(self, m_per_n: float) -> None: ...
+
+    def compute_workspace(
+        self,
+        direction: np.ndarray,
+        y: float,
+        quantity: str,
+        progress: Any,
+        done: Any,
+    ) -> None: ...
+
+    def clear_workspace(self) -> None: ...
+
+    def open_in_viewer(self, path: str | Path) -> str: ...
+
+
+class Readout:
+    """What the panels show at one read-out instant; each text is computed once per
+    read-out, however many browsers show it."""
+
+    def __init__(self, station: Station, display: Display):
+        self.station, self.display = station, display
 
     @cached_property
     def force_text(self) -> str:
@@ -130,16 +172,16 @@ class Frame:
         tension against the limits, the mapping, the reason. While palpating, between
         touches it holds the last contact's verdict (for `VERDICT_HOLD_S`) instead of
         flickering to "no force"."""
-        d, app = self.display, self.app
+        d, station = self.display, self.station
         if d.check is None:
             return "The fingertip is on the base plane y = 0: no force can be rendered."
         now = time.monotonic()
         if np.any(d.desired):
-            text = verdict_text(d, app.scene)
-            app.last_verdict = (now, text)
+            text = verdict_text(d, station.scene)
+            station.last_verdict = (now, text)
             return text
-        held = app.last_verdict
-        if app.force_source == "contact" and held and now - held[0] < VERDICT_HOLD_S:
+        held = station.last_verdict
+        if station.force_source == "contact" and held and now - held[0] < VERDICT_HOLD_S:
             return f"*Last contact, {now - held[0]:.1f} s ago:*  \n{held[1]}"
         return (
             "**No force desired** (free space): taut cables cannot render zero; the finger "
@@ -149,7 +191,7 @@ class Frame:
     @cached_property
     def loop_text(self) -> str:
         """The loop panel's read-out: rate and jitter of the last seconds, link, faults."""
-        loop = self.app.loop
+        loop = self.station.loop
         st = loop.stats
         periods = loop.recent_periods(TIMING_WINDOW_S)
         if len(periods) > 10:
@@ -179,14 +221,15 @@ class Panel(ABC):
 
     Attributes:
         title: the folder's title. expanded: open when the page loads.
-        app: the app. client: the browser. controls: the instructor-only widgets.
+        host: the app (see `Host`). station: its station. client: the browser.
+        controls: the instructor-only widgets.
     """
 
     title: ClassVar[str]
     expanded: ClassVar[bool] = True
 
-    def __init__(self, app: TchiApp, client: viser.ClientHandle):
-        self.app, self.client = app, client
+    def __init__(self, host: Host, client: viser.ClientHandle):
+        self.host, self.station, self.client = host, host.station, client
         self.controls: list[Any] = []
 
     def build(self) -> None:
@@ -206,17 +249,17 @@ class Panel(ABC):
             control.disabled = not instructor
 
     def sync(self) -> None:  # noqa: B027 - panels without shared state have nothing to sync
-        """Show the app's shared state in the widgets."""
+        """Show the station's state in the widgets."""
 
-    def update(self, frame: Frame) -> None:  # noqa: B027
-        """Show a read-out frame (5 Hz)."""
+    def update(self, readout: Readout) -> None:  # noqa: B027
+        """Show a read-out (5 Hz)."""
 
     def plot(self, history: History) -> None:  # noqa: B027
         """Redraw plots from the recent history (2 Hz)."""
 
     def refused(self, event: viser.GuiEvent) -> bool:
-        """True when the edit behind ``event`` is not allowed (see `TchiApp.refuse`)."""
-        return self.app.refuse(event)
+        """True when the edit behind ``event`` is not allowed (see `Host.refuse`)."""
+        return self.host.refuse(event)
 
 
 class RolePanel(Panel):
@@ -233,7 +276,7 @@ class RolePanel(Panel):
     def _unlock(self, event: viser.GuiEvent) -> None:
         if event.client is None:
             return
-        if not secrets.compare_digest(self.token.value.strip(), self.app.token):
+        if not self.host.unlock(event.client, self.token.value):
             event.client.add_notification(
                 "Wrong token",
                 "The instructor token is printed where tchi-web serve was started.",
@@ -241,7 +284,6 @@ class RolePanel(Panel):
             )
             return
         self.token.value = ""
-        self.app.grant_instructor(event.client)
 
     def set_instructor(self, instructor: bool) -> None:
         if instructor:
@@ -254,7 +296,11 @@ class DevicePanel(Panel):
     title = "Device"
 
     def add(self, gui: viser.GuiApi) -> None:
-        g, lim, hw = self.app.scene.geometry, self.app.scene.limits, self.app.scene.hardware
+        g, lim, hw = (
+            self.station.scene.geometry,
+            self.station.scene.limits,
+            self.station.scene.hardware,
+        )
         self.lx = gui.add_number("Lx (m)", g.lx, min=0.1, max=5.0, step=0.01)
         self.lz = gui.add_number("Lz (m)", g.lz, min=0.1, max=5.0, step=0.01)
         self.t_min = gui.add_number("t_min (N)", lim.t_min, min=0.0, max=50.0, step=0.01)
@@ -273,15 +319,19 @@ class DevicePanel(Panel):
             return
         try:
             if event.target in (self.lx, self.lz):
-                self.app.set_geometry(self.lx.value, self.lz.value)
+                self.station.set_geometry(self.lx.value, self.lz.value)
             else:
-                self.app.set_limits(self.t_min.value, self.t_max.value, self.pulley.value)
+                self.station.set_limits(self.t_min.value, self.t_max.value, self.pulley.value)
         except ValueError as exc:  # a TensionLimits or Geometry that cannot be
             self.client.add_notification("Invalid value", str(exc), color="red")
-        self.app.sync_widgets()
+        self.host.sync_widgets()
 
     def sync(self) -> None:
-        g, lim, hw = self.app.scene.geometry, self.app.scene.limits, self.app.scene.hardware
+        g, lim, hw = (
+            self.station.scene.geometry,
+            self.station.scene.limits,
+            self.station.scene.hardware,
+        )
         self.lx.value, self.lz.value = g.lx, g.lz
         self.t_min.value, self.t_max.value = round(lim.t_min, 3), round(lim.t_max, 3)
         self.pulley.value = hw.pulley_radius_m
@@ -293,9 +343,9 @@ class FingertipPanel(Panel):
     title = "Fingertip"
 
     def add(self, gui: viser.GuiApi) -> None:
-        script = self.app.script
+        script = self.station.script
         self.source = gui.add_markdown(f"Source: {SOURCES.get(script or '', '**device**')}")
-        start = self.app.scene.start
+        start = self.station.scene.start
         self.position = gui.add_vector3("Position (m)", _mm(start), step=0.001)
         self.position.on_update(self._moved)
         self.controls = [self.position]
@@ -307,17 +357,17 @@ class FingertipPanel(Panel):
     def _moved(self, event: viser.GuiEvent) -> None:
         if self.refused(event):
             return
-        self.app.set_fingertip(self.position.value)
+        self.host.set_fingertip(self.position.value)
 
     def _resume(self, event: viser.GuiEvent) -> None:
         if self.refused(event):
             return
-        self.app.resume_script()
+        self.station.resume_script()
 
-    def update(self, frame: Frame) -> None:
+    def update(self, readout: Readout) -> None:
         """The fields follow the fingertip, unless an instructor is typing a point."""
-        if not self.app.is_instructor(self.client) or not self.app.hand_held:
-            self.position.value = _mm(frame.display.position)
+        if not self.host.is_instructor(self.client) or not self.station.hand_held:
+            self.position.value = _mm(readout.display.position)
 
 
 class ForcePanel(Panel):
@@ -326,21 +376,23 @@ class ForcePanel(Panel):
     title = "Force"
 
     def add(self, gui: viser.GuiApi) -> None:
-        app = self.app
+        station = self.station
         self.source = gui.add_dropdown(
-            "Desired force", ("contact", "typed"), initial_value=app.force_source
+            "Desired force", ("contact", "typed"), initial_value=station.force_source
         )
-        typed = app.typed_force
+        typed = station.typed_force
         self.typed = gui.add_vector3(
             "Typed force (N)", (float(typed[0]), float(typed[1]), float(typed[2])), step=0.05
         )
-        self.strategy = gui.add_dropdown("Strategy", STRATEGIES, initial_value=app.scene.strategy)
-        self.force_set = gui.add_checkbox("Show force set", app.show_force_set)
+        self.strategy = gui.add_dropdown(
+            "Strategy", STRATEGIES, initial_value=station.scene.strategy
+        )
+        self.force_set = gui.add_checkbox("Show force set", station.show_force_set)
         self.controls = [self.source, self.typed, self.strategy, self.force_set]
         for control in self.controls:
             control.on_update(self._changed)
         self.xray = None
-        if app.view.skin is not None:
+        if self.host.view.skin is not None:
             self.xray = gui.add_checkbox("See-through skin", False)
             self.xray.on_update(self._xray)
         self.readout = gui.add_markdown("")
@@ -349,29 +401,32 @@ class ForcePanel(Panel):
         if self.refused(event):
             return
         strategy: Strategy = self.strategy.value  # type: ignore[assignment]
-        self.app.set_force(
-            source=self.source.value,
+        check = self.station.set_force(
+            source="typed" if self.source.value == "typed" else "contact",
             typed=self.typed.value,
             strategy=strategy,
             show_force_set=self.force_set.value,
-            notify=self.client,
         )
+        if check is not None and not check.feasible:
+            self.client.add_notification(
+                "Infeasible force", check.reason, color="yellow", auto_close_seconds=5.0
+            )
 
     def _xray(self, event: viser.GuiEvent) -> None:
         """Anyone may look through the skin at the spine (a view, not a change)."""
         if event.client is not None and self.xray is not None:
-            self.app.view.see_through(bool(self.xray.value))
+            self.host.view.see_through(bool(self.xray.value))
 
     def sync(self) -> None:
-        app = self.app
-        self.source.value = app.force_source
-        self.typed.value = _mm(app.typed_force)
-        self.strategy.value = app.scene.strategy
-        self.force_set.value = app.show_force_set
+        station = self.station
+        self.source.value = station.force_source
+        self.typed.value = _mm(station.typed_force)
+        self.strategy.value = station.scene.strategy
+        self.force_set.value = station.show_force_set
 
-    def update(self, frame: Frame) -> None:
-        if self.readout.content != frame.force_text:
-            self.readout.content = frame.force_text
+    def update(self, readout: Readout) -> None:
+        if self.readout.content != readout.force_text:
+            self.readout.content = readout.force_text
 
 
 class ExamplesPanel(Panel):
@@ -380,7 +435,7 @@ class ExamplesPanel(Panel):
     title = "Paper examples"
 
     def add(self, gui: viser.GuiApi) -> None:
-        self.caption = gui.add_markdown(self.app.tour_caption())
+        self.caption = gui.add_markdown(self.station.tour_caption())
         self.buttons = [gui.add_button(f"Example {k}") for k in (1, 2, 3)]
         for k, button in enumerate(self.buttons, start=1):
             button.on_click(lambda event, k=k: self._example(event, k))
@@ -391,15 +446,15 @@ class ExamplesPanel(Panel):
     def _example(self, event: viser.GuiEvent, k: int) -> None:
         if self.refused(event):
             return
-        self.app.show_paper_example(k)
+        self.station.show_paper_example(k)
 
     def _back(self, event: viser.GuiEvent) -> None:
         if self.refused(event):
             return
-        self.app.back_to_the_scene()
+        self.station.back_to_the_scene()
 
     def sync(self) -> None:
-        self.caption.content = self.app.tour_caption()
+        self.caption.content = self.station.tour_caption()
 
 
 class PlotsPanel(Panel):
@@ -470,7 +525,7 @@ class WorkspacePanel(Panel):
     def _clear(self, event: viser.GuiEvent) -> None:
         if self.refused(event):
             return
-        self.app.clear_workspace()
+        self.host.clear_workspace()
 
     def _compute(self, event: viser.GuiEvent) -> None:
         if self.refused(event):
@@ -483,7 +538,7 @@ class WorkspacePanel(Panel):
             return
         self.go.disabled = True
         self.progress.visible = True
-        self.app.compute_workspace(
+        self.host.compute_workspace(
             direction, float(self.y.value), self.quantity.value, self._progress, self._done
         )
 
@@ -492,11 +547,11 @@ class WorkspacePanel(Panel):
 
     def _done(self, message: str) -> None:
         self.progress.visible = False
-        self.go.disabled = not self.app.is_instructor(self.client)
+        self.go.disabled = not self.host.is_instructor(self.client)
         self.client.add_notification("Workspace", message, color="blue", auto_close_seconds=5.0)
 
     def sync(self) -> None:
-        legend = self.app.workspace_legend
+        legend = self.station.workspace_legend
         self.legend.visible = self.clear.visible = bool(legend)
         self.legend.content = legend
 
@@ -508,25 +563,25 @@ class ViewPanel(Panel):
     title = "View"
 
     def add(self, gui: viser.GuiApi) -> None:
-        self.view: View = self.app.view.default_view
+        self.view: View = self.host.view.default_view
         buttons = gui.add_button_group("Camera", VIEWS)
         buttons.on_click(lambda event: self.look(event.target.value))  # type: ignore[arg-type]
         self.labels = None
-        if self.app.scene.anatomy is not None:
+        if self.station.scene.anatomy is not None:
             self.labels = gui.add_checkbox("Landmarks and sites", True)
             self.labels.on_update(
-                lambda _: self.app.view.show_labels(bool(self.labels and self.labels.value))
+                lambda _: self.host.view.show_labels(bool(self.labels and self.labels.value))
             )
         self.scale = gui.add_dropdown(
             "Arrows: 1 N =",
             tuple(f"{100 * m:g} cm" for m in ARROW_SCALES_M_PER_N),
-            initial_value=f"{100 * self.app.view.arrow_m_per_n:g} cm",
+            initial_value=f"{100 * self.host.view.arrow_m_per_n:g} cm",
         )
         self.scale.on_update(self._scale)
 
     def _scale(self, event: viser.GuiEvent) -> None:
         if event.client is not None:
-            self.app.set_arrow_scale(float(self.scale.value.removesuffix(" cm")) / 100)
+            self.host.set_arrow_scale(float(self.scale.value.removesuffix(" cm")) / 100)
 
     def look(self, view: View) -> None:
         """Frame this browser's camera on a preset view."""
@@ -535,10 +590,10 @@ class ViewPanel(Panel):
         width, height = 1280, 800
         if camera.update_timestamp != 0.0:
             width, height = camera.image_width, camera.image_height
-        display = self.app.display
-        fingertip = display.position if display is not None else self.app.scene.start
+        display = self.station.display
+        fingertip = display.position if display is not None else self.station.scene.start
         pose = camera_pose(
-            view, self.app.scene, np.asarray(fingertip), width_px=width, height_px=height
+            view, self.station.scene, np.asarray(fingertip), width_px=width, height_px=height
         )
         with self.client.atomic():
             camera.fov = pose.fov
@@ -546,12 +601,12 @@ class ViewPanel(Panel):
             camera.look_at = pose.look_at
             camera.up_direction = pose.up
 
-    def update(self, frame: Frame) -> None:
+    def update(self, readout: Readout) -> None:
         if self.view == "Close-up":  # the close-up follows the fingertip
             self.look("Close-up")
 
     def sync(self) -> None:
-        self.scale.value = f"{100 * self.app.view.arrow_m_per_n:g} cm"
+        self.scale.value = f"{100 * self.host.view.arrow_m_per_n:g} cm"
 
 
 class LegendPanel(Panel):
@@ -560,18 +615,18 @@ class LegendPanel(Panel):
     title = "Legend"
 
     def add(self, gui: viser.GuiApi) -> None:
-        self.bar = gui.add_image(tension_bar(self.app.scene.limits), label="Cable tension")
+        self.bar = gui.add_image(tension_bar(self.station.scene.limits), label="Cable tension")
         self.text = gui.add_markdown("")
         self.sync()
 
     def sync(self) -> None:
-        lim = self.app.scene.limits
+        lim = self.station.scene.limits
         self.bar.image = tension_bar(lim)
         self.text.content = (
             f"Cables: blue at t_min {lim.t_min:.2f} N to red at t_max {lim.t_max:.2f} N; "
             "**grey** at t_min (slack), **magenta** at t_max (saturated).  \n"
             f"Arrows: **orange** desired, **green** rendered force; 1 N = "
-            f"{100 * self.app.view.arrow_m_per_n:g} cm.  \n"
+            f"{100 * self.host.view.arrow_m_per_n:g} cm.  \n"
             "Blue **tetrahedron** B1B2B3P: only forces pointing into it can be rendered.  \n"
             "**Projection** (Figs. 4-5): from P along the desired force to y = 0; its point "
             "is **green** inside the base triangle (renderable), **red** outside."
@@ -586,9 +641,9 @@ class LoopPanel(Panel):
     def add(self, gui: viser.GuiApi) -> None:
         self.text = gui.add_markdown("starting...")
 
-    def update(self, frame: Frame) -> None:
-        if self.text.content != frame.loop_text:
-            self.text.content = frame.loop_text
+    def update(self, readout: Readout) -> None:
+        if self.text.content != readout.loop_text:
+            self.text.content = readout.loop_text
 
 
 class SessionsPanel(Panel):
@@ -600,7 +655,7 @@ class SessionsPanel(Panel):
 
     def add(self, gui: viser.GuiApi) -> None:
         self.status = gui.add_markdown("")
-        self.record = gui.add_checkbox("Record this session", self.app.recording is not None)
+        self.record = gui.add_checkbox("Record this session", self.station.recording is not None)
         self.record.on_update(self._toggle)
         self.pick = gui.add_dropdown("Recording", self._names() or ("(none yet)",))
         self.open = gui.add_button("Open in the viewer")
@@ -610,7 +665,7 @@ class SessionsPanel(Panel):
         self.sync()
 
     def _names(self) -> tuple[str, ...]:
-        folder = self.app.recordings
+        folder = self.station.recordings
         if not folder.is_dir():
             return ()
         files = sorted(folder.glob("*.tchi"), key=lambda p: -p.stat().st_mtime)
@@ -621,29 +676,29 @@ class SessionsPanel(Panel):
             return
         try:
             if self.record.value:
-                self.app.start_recording()
+                self.station.start_recording()
             else:
-                self.app.stop_recording()
+                self.station.stop_recording()
         except TchiError as exc:
             self.client.add_notification("Cannot record", str(exc), color="red")
-            self.app.sync_widgets()
+            self.host.sync_widgets()
 
     def _open(self, event: viser.GuiEvent) -> None:
         name = self.pick.value
         try:
-            url = self.app.open_in_viewer(self.app.recordings / name)
+            url = self.host.open_in_viewer(self.station.recordings / name)
         except TchiError as exc:
             self.client.add_notification("Cannot open", str(exc), color="red")
             return
         self.link.content = f"**[Open {name} in the viewer]({url})** (a new tab)"
 
     def sync(self) -> None:
-        rec = self.app.recording
+        rec = self.station.recording
         self.record.value = rec is not None
         self.status.content = (
-            f"Recording to `{rec.name}` in {self.app.recordings}"
+            f"Recording to `{rec.name}` in {self.station.recordings}"
             if rec is not None
-            else f"Not recording. Recordings are kept in {self.app.recordings}."
+            else f"Not recording. Recordings are kept in {self.station.recordings}."
         )
         names = self._names() or ("(none yet)",)
         if tuple(self.pick.options) != names:
@@ -664,3 +719,19 @@ DEFAULT_PANELS: Sequence[type[Panel]] = (
     SessionsPanel,
 )
 """The panels of every browser, top to bottom."""
+
+
+def extension_panels() -> tuple[type[Panel], ...]:
+    """The panel classes that installed packages name in the ``tchi_web.panels`` entry point
+    group, in the order of the packages (``tchi-web serve`` and ``train`` add them below their
+    own panels).
+
+    Raises:
+        TchiError: an entry point that does not name a `Panel` subclass.
+    """
+    panels = []
+    for found in load_entry_points("tchi_web.panels"):
+        if not (isinstance(found, type) and issubclass(found, Panel)):
+            raise TchiError(f"the tchi_web.panels entry point {found!r} is not a Panel subclass")
+        panels.append(found)
+    return tuple(panels)

@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import math
 import time
-from typing import TYPE_CHECKING, Literal, cast
+from typing import Literal, Protocol, cast
 
 import numpy as np
 import viser
 import viser.uplot
 
-from tchi_web.app.panels import ForcePanel, Panel, RolePanel, SessionsPanel, ViewPanel
+from tchi_web.app.panels import ForcePanel, Host, Panel, RolePanel, SessionsPanel, ViewPanel
 from tchi_web.core import TchiError
 from tchi_web.devices.process import SetRegions
 from tchi_web.haptics.scene import HapticStep
@@ -38,9 +38,6 @@ from tchi_web.training.session import (
     TrainingSession,
 )
 from tchi_web.training.store import Store
-
-if TYPE_CHECKING:
-    from tchi_web.app.server import TchiApp
 
 __all__ = ["TRAINING_PANELS", "DashboardPanel", "Trainer", "TrainingPanel"]
 
@@ -56,13 +53,21 @@ def _node(site: str) -> str:
     return "/training/sites/" + site.replace(" ", "_")
 
 
+class TrainingHost(Host, Protocol):
+    """What the trainer and its panels need of the app: a panel's `Host`, the viser server (for
+    the sites' clickable markers) and the trainer itself."""
+
+    server: viser.ViserServer
+    trainer: Trainer | None
+
+
 class Trainer:
     """The station's training state, shared by every browser (see the module docstring)."""
 
-    def __init__(self, app: TchiApp, store: Store, *, method: Method = "staircase"):
-        if app.scene.anatomy is None:
+    def __init__(self, host: TrainingHost, store: Store, *, method: Method = "staircase"):
+        if host.station.scene.anatomy is None:
             raise TchiError("training needs a scene with the back (scenes/back.toml)")
-        self.app, self.store = app, store
+        self.host, self.store = host, store
         self.method: Method = method
         self.session: TrainingSession | None = None
         self.client_id: int | None = None  # the browser of the running session's student
@@ -73,9 +78,9 @@ class Trainer:
         self.trial_start: float | None = None  # monotonic s, once the finger is off the skin
         self._truth_touched = 0.0
         self._last_t: float | None = None
-        api = app.server.scene
+        api = host.server.scene
         self.markers: dict[str, viser.IcosphereHandle] = {}
-        for site, mark in app.scene.anatomy.sites.items():
+        for site, mark in host.station.scene.anatomy.sites.items():
             skin, normal = np.asarray(mark["skin"]), np.asarray(mark["normal"])
             handle = api.add_icosphere(
                 _node(site),
@@ -94,11 +99,11 @@ class Trainer:
     # ------------------------------------------------------------------ control
     def start(self, client: viser.ClientHandle, student: str, kind: Kind, method: Method) -> None:
         """``student`` starts a session in ``client``'s browser; the first trial follows."""
-        with self.app.lock:
+        with self.host.station.lock:
             if self.phase not in ("idle", "finished"):
                 raise TchiError(f"a session of {self.session.student} runs on this station")  # type: ignore[union-attr]
             self.session = TrainingSession(
-                self.app.scene,
+                self.host.station.scene,
                 student=student,
                 kind=kind,
                 store=self.store,
@@ -106,13 +111,13 @@ class Trainer:
             )
             self.client_id, self.result = client.client_id, None
             self._next()
-        self.app.sync_widgets()
+        self.host.sync_widgets()
 
     def set_transparent(self, on: bool) -> None:
         """Transparent practice: the skin see-through and the hidden region shown."""
-        with self.app.lock:
+        with self.host.station.lock:
             self.transparent = bool(on) and self.session is not None and self.session.kind != "test"
-            self.app.view.see_through(self.transparent)
+            self.host.view.see_through(self.transparent)
             self._show_region()
 
     def _show_region(self) -> None:
@@ -131,15 +136,15 @@ class Trainer:
         self.feedback = None
         if session.finished:
             self.result = session.finish()
-            self.app.loop.send(SetRegions(()))
+            self.host.station.loop.send(SetRegions(()))
             self.phase = "finished"
             for handle in self.markers.values():
                 handle.visible = False
             self.set_transparent(False)
             return
         trial = session.next_trial()
-        self.app.loop.send(SetRegions(tuple(self.app.scene.regions)))
-        self.app.note(
+        self.host.station.loop.send(SetRegions(tuple(self.host.station.scene.regions)))
+        self.host.station.note(
             "trial",
             f"trial {trial.number} of {session.student}: {trial.difference:.0%} softer at "
             f"{trial.site}",
@@ -151,10 +156,10 @@ class Trainer:
 
     def next(self, client: viser.ClientHandle | None) -> None:
         """The student's Next after the feedback."""
-        with self.app.lock:
+        with self.host.station.lock:
             if self.phase == "feedback" and self.is_student(client):
                 self._next()
-        self.app.sync_widgets()
+        self.host.sync_widgets()
 
     def is_student(self, client: viser.ClientHandle | None) -> bool:
         """Whether ``client`` is the browser of the running session's student."""
@@ -162,7 +167,7 @@ class Trainer:
 
     def answer(self, client: viser.ClientHandle | None, site: str) -> None:
         """``client`` names ``site`` (a button or a marker)."""
-        with self.app.lock:
+        with self.host.station.lock:
             session = self.session
             if (
                 session is None
@@ -174,7 +179,7 @@ class Trainer:
             elapsed = 0.0 if start is None else time.monotonic() - start
             self.feedback = feedback = session.answer(site, elapsed)
             verdict = "right" if feedback.correct else f"wrong, it was {feedback.true_site}"
-            self.app.note(
+            self.host.station.note(
                 "answer",
                 f"answer {site}: {verdict} ({elapsed:.1f} s)",
                 site=site,
@@ -191,19 +196,19 @@ class Trainer:
                     self.markers[site].color = WRONG_RED
                 if feedback.finished:
                     self._next()
-        self.app.sync_widgets()
+        self.host.sync_widgets()
 
     def stop(self) -> None:
         """End the running session now (its answered trials are kept and scored)."""
-        with self.app.lock:
+        with self.host.station.lock:
             if self.session is not None and self.phase not in ("idle", "finished"):
                 self.result = self.session.finish()
                 self.phase = "finished"
-                self.app.loop.send(SetRegions(()))
+                self.host.station.loop.send(SetRegions(()))
                 for handle in self.markers.values():
                     handle.visible = False
                 self.set_transparent(False)
-        self.app.sync_widgets()
+        self.host.sync_widgets()
 
     def tick(self, step: HapticStep) -> None:
         """One published state (called at the app's update rate, under its lock)."""
@@ -232,7 +237,7 @@ class Trainer:
         s = self.session
         if s is None:
             return "Enter your name or ID, choose practice or test, press **Start**."
-        if client is not None and not (self.is_student(client) or self.app.is_instructor(client)):
+        if client is not None and not (self.is_student(client) or self.host.is_instructor(client)):
             if self.phase == "finished":
                 return "Enter your name or ID, choose practice or test, press **Start**."
             return f"A session of **{s.student}** runs on this station."
@@ -280,9 +285,10 @@ class TrainingPanel(Panel):
     """The student's task (see the module docstring)."""
 
     title = "Palpation training"
+    host: TrainingHost
 
     def add(self, gui: viser.GuiApi) -> None:
-        trainer = self.app.trainer
+        trainer = self.host.trainer
         assert trainer is not None
         self.trainer = trainer
         self.student = gui.add_text("Name or ID", "")
@@ -338,7 +344,7 @@ class TrainingPanel(Panel):
         self.trainer.set_transparent(self.transparent.value)
 
     def _stop(self, event: viser.GuiEvent) -> None:
-        if self.trainer.is_student(event.client) or self.app.is_instructor(event.client):
+        if self.trainer.is_student(event.client) or self.host.is_instructor(event.client):
             self.trainer.stop()
 
     def sync(self) -> None:
@@ -356,7 +362,7 @@ class TrainingPanel(Panel):
         name = self.student.value.strip() if mine or not running else ""
         self.own.content = self._own_results(name)
 
-    def update(self, frame) -> None:
+    def update(self, readout) -> None:
         text = self.trainer.status_text(self.client)
         if self.status.content != text:
             self.status.content = text
@@ -384,6 +390,7 @@ class DashboardPanel(Panel):
     """The instructor dashboard (built only once the browser unlocks the instructor role)."""
 
     title = "Instructor dashboard"
+    host: TrainingHost
 
     def build(self) -> None:
         gui = self.client.gui
@@ -404,7 +411,7 @@ class DashboardPanel(Panel):
             self._build()
 
     def _build(self) -> None:
-        self.store = self.app.trainer.store  # type: ignore[union-attr]
+        self.store = self.host.trainer.store  # type: ignore[union-attr]
         gui = self.client.gui
         with self.folder:
             self._add_dashboard(gui)
@@ -501,7 +508,7 @@ class DashboardPanel(Panel):
         self.trials.content = "\n".join(lines)
 
     def _export(self, event: viser.GuiEvent) -> None:
-        if event.client is None or not self.app.is_instructor(event.client):
+        if event.client is None or not self.host.is_instructor(event.client):
             return
         name = self.pick.value
         text = self.store.export_csv(None if name == "-" else name)
@@ -511,7 +518,7 @@ class DashboardPanel(Panel):
     def _confirm_delete(self, event: viser.GuiEvent) -> None:
         client = event.client
         name = self.pick.value
-        if client is None or name == "-" or not self.app.is_instructor(client):
+        if client is None or name == "-" or not self.host.is_instructor(client):
             return
         with client.gui.add_modal(f"Delete {name}?") as modal:
             client.gui.add_markdown(
@@ -531,7 +538,7 @@ class DashboardPanel(Panel):
             no.on_click(lambda _: modal.close())
 
     def sync(self) -> None:
-        if self.built and self.app.trainer is not None and self.app.trainer.phase == "finished":
+        if self.built and self.host.trainer is not None and self.host.trainer.phase == "finished":
             self.show()
 
 

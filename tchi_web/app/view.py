@@ -27,7 +27,8 @@ from typing import Literal
 import numpy as np
 import viser
 
-from tchi_web.core import ForceCheck, ForceSet, Geometry, TensionLimits
+from tchi_web.app.station import Display
+from tchi_web.core import Geometry, TensionLimits
 from tchi_web.haptics.scene import Scene
 
 __all__ = ["ARROW_M_PER_N", "VIEWS", "CameraPose", "Display", "SceneView", "View", "camera_pose"]
@@ -69,18 +70,6 @@ SITE = (40, 40, 40)
 BONE = (238, 232, 214)
 ROLE_COLOURS = {"skin": SKIN, "inner": BONE, "surface": (170, 190, 210), "wall": (160, 170, 200)}
 """Colours of the objects' drawables by role (`tchi_web.haptics.objects.Drawable`)."""
-
-
-@dataclass(frozen=True)
-class Display:
-    """Everything the 3D scene shows at one instant (SI units)."""
-
-    position: np.ndarray
-    desired: np.ndarray
-    rendered: np.ndarray
-    tensions: np.ndarray
-    check: ForceCheck | None
-    force_set: ForceSet | None
 
 
 def tension_bar(limits: TensionLimits, width_px: int = 300, height_px: int = 16) -> np.ndarray:

@@ -1,6 +1,6 @@
-"""The session viewer: a recorded session in the browser, scrubbed, played, compared, exported.
+"""The session viewer: a recording in the browser, scrubbed, played, compared, exported.
 
-`SessionViewer` is a viser server over recordings (``.tchi``). Each browser plays its own copy:
+`RecordingViewer` is a viser server over recordings (``.tchi``). Each browser plays its own copy:
 its own 3D scene, drawn by the live app's `SceneView` (the same ``/tchi/...`` and
 ``/scene/...`` nodes), and its own timeline, so a class can each review a session at their own
 pace. Every browser can view; deleting a recording needs the instructor token.
@@ -68,11 +68,14 @@ from tchi_web.devices.review import (
 from tchi_web.haptics.scene import SCENES, Scene, SceneError, load_scene
 
 __all__ = [
+    "EXPORT_FORMATS",
     "SPEEDS",
     "ClientPlayer",
-    "Session",
-    "SessionViewer",
+    "ExportFormat",
+    "RecordingViewer",
+    "Review",
     "export_html",
+    "export_recording",
     "plot_curves",
     "trail",
 ]
@@ -97,7 +100,7 @@ MARKED_EVENTS = 60
 """The time slider marks at most this many events (the rarer kinds first)."""
 LISTED_EVENTS = 500
 MAX_HTML_S = 120.0
-"""The viewer's HTML export covers at most this much of a session, s (one update per frame)."""
+"""The viewer's HTML export covers at most this much of a review, s (one update per frame)."""
 COMPARE_COLOUR = (150, 60, 220)
 Align = Literal["start", "first contact", "first trial"]
 ALIGNS: tuple[Align, ...] = ("start", "first contact", "first trial")
@@ -109,7 +112,7 @@ SERIES = (
 
 
 @dataclass
-class Session:
+class Review:
     """One opened recording: its rows (mapped from the file), times from its first row (s) and
     the scene it was run on (geometry and limits as recorded). Its `events` are found on first
     use, so that the first frame can be drawn before the whole file is scanned."""
@@ -120,7 +123,7 @@ class Session:
     scene_note: str = ""
 
     @classmethod
-    def open(cls, path: str | Path) -> Session:
+    def open(cls, path: str | Path) -> Review:
         """Open ``path``; raises `RecordingError` (one line) when it is not a readable
         recording or has no rows."""
         recording = read_recording(path)
@@ -248,18 +251,18 @@ def _load_once(name: str) -> Scene:
     return _SCENES[name]
 
 
-def trail(session: Session, rows: slice, colour: tuple[int, int, int] | None = None):
+def trail(review: Review, rows: slice, colour: tuple[int, int, int] | None = None):
     """Segments (M, 2, 3) m and colours (M, 2, 3) of the path where it touched, on the skin
     (the proxy, lifted `TRAIL_LIFT_M`), thinned to `TRAIL_SEGMENTS`; by normal force from
     blue to red, or all ``colour``."""
-    d = session.recording.data
+    d = review.recording.data
     n = rows.stop - rows.start
     stride = max(1, -(-n // TRAIL_SEGMENTS))
     picked = np.arange(rows.start, rows.stop, stride)
     if len(picked) < 2:
         return np.zeros((0, 2, 3)), np.zeros((0, 2, 3), dtype=np.uint8)
-    p = columns(session.recording, ("x", "y", "z"), picked)
-    proxy = columns(session.recording, ("proxy_x", "proxy_y", "proxy_z"), picked)
+    p = columns(review.recording, ("x", "y", "z"), picked)
+    proxy = columns(review.recording, ("proxy_x", "proxy_y", "proxy_z"), picked)
     out = proxy - p  # the skin's outward normal, where the finger sinks in
     depth = np.linalg.norm(out, axis=1, keepdims=True)
     p = proxy + TRAIL_LIFT_M * np.where(depth > 1e-6, out / np.maximum(depth, 1e-12), 0.0)
@@ -269,7 +272,7 @@ def trail(session: Session, rows: slice, colour: tuple[int, int, int] | None = N
     if colour is not None:
         colours = np.broadcast_to(np.array(colour, dtype=np.uint8), (len(segments), 2, 3))
         return segments, np.ascontiguousarray(colours)
-    force = normal_force(session.recording, picked[:-1][keep])
+    force = normal_force(review.recording, picked[:-1][keep])
     s = np.clip(force / TRAIL_MAX_N, 0.0, 1.0)[:, None]
     low, mid, high = (np.array(c, dtype=float) for c in TRAIL_RAMP)
     rgb = np.where(s < 0.5, low + 2 * s * (mid - low), mid + (2 * s - 1) * (high - mid))
@@ -278,21 +281,21 @@ def trail(session: Session, rows: slice, colour: tuple[int, int, int] | None = N
 
 
 def plot_curves(
-    session: Session,
+    review: Review,
     t_from: float,
     t_to: float,
     *,
-    compare: Session | None = None,
+    compare: Review | None = None,
     offset: float = 0.0,
     buckets: int = PLOT_BUCKETS,
 ) -> list[tuple[np.ndarray, list[np.ndarray]]]:
     """Each Figure 7 plot's times (s) and series over ``t_from``..``t_to`` (s from the start),
     min/max per bucket (`column_envelopes`); a comparison's three series follow, sampled at
     ``t + offset``."""
-    rows = session.rows(t_from, t_to)
-    t0 = float(session.recording.data["t"][0])
+    rows = review.rows(t_from, t_to)
+    t0 = float(review.recording.data["t"][0])
     names = [n for _, group in SERIES for n in group]
-    x, values = column_envelopes(session.recording, names, buckets, rows)
+    x, values = column_envelopes(review.recording, names, buckets, rows)
     x = x - t0  # s from the start
     picked = None
     if compare is not None:  # the comparison's rows at the same instants (2 x buckets rows)
@@ -312,16 +315,16 @@ class ClientPlayer:
 
     def __init__(
         self,
-        viewer: SessionViewer,
+        viewer: RecordingViewer,
         client: viser.ClientHandle,
-        session: Session,
-        compare: Session | None = None,
+        review: Review,
+        compare: Review | None = None,
     ):
-        self.viewer, self.client, self.session = viewer, client, session
+        self.viewer, self.client, self.review = viewer, client, review
         self.cursor = 0.0  # s from the start
         self.playing = False
         self.speed = 1.0
-        self.range = (0.0, session.duration_s)
+        self.range = (0.0, review.duration_s)
         self.looping = False
         self.compare = compare
         self.offset = 0.0  # compare time - our time, s (aligned at the start)
@@ -332,7 +335,7 @@ class ClientPlayer:
 
     # ---------------------------------------------------------------- build
     def _build(self) -> None:
-        s, client = self.session, self.client
+        s, client = self.review, self.client
         self.view = SceneView(client, s.scene, draggable=False, show_force_set=False)
         self.view.update(s.display(0))  # the first frame goes out before the events are found
         api = client.scene
@@ -458,14 +461,14 @@ class ClientPlayer:
 
     def _marks(self) -> tuple[tuple[float, str], ...]:
         """The slider's event marks: the rarer kinds first, at most `MARKED_EVENTS`."""
-        rare = [e for e in self.session.events if e.kind not in ("contact start", "contact end")]
-        common = [e for e in self.session.events if e.kind == "contact start"]
+        rare = [e for e in self.review.events if e.kind not in ("contact start", "contact end")]
+        common = [e for e in self.review.events if e.kind == "contact start"]
         picked = (rare + common)[:MARKED_EVENTS]
         return tuple((round(e.t, 3), "") for e in sorted(picked, key=lambda e: e.t))
 
     # ----------------------------------------------------------------- plots
     def _curves(self) -> list[tuple[np.ndarray, list[np.ndarray]]]:
-        return plot_curves(self.session, *self.range, compare=self.compare, offset=self.offset)
+        return plot_curves(self.review, *self.range, compare=self.compare, offset=self.offset)
 
     def _draw_plots(self) -> None:
         k_now = None
@@ -488,7 +491,7 @@ class ClientPlayer:
     def seek(self, t: float) -> None:
         """Show the recording at ``t`` (s from its start, clamped to the recording)."""
         with self.lock:
-            s = self.session
+            s = self.review
             self.cursor = float(np.clip(t, 0.0, s.duration_s))
             k = s.row_at(self.cursor)
             with self.client.atomic():
@@ -549,7 +552,7 @@ class ClientPlayer:
         elif choice == "tick ▶":
             self.seek(self.cursor + self.tick_s)
         else:
-            times = [e.t for e in self.session.events]
+            times = [e.t for e in self.review.events]
             if choice == "event ▶":
                 later = [t for t in times if t > self.cursor + 1e-9]
                 self.seek(later[0] if later else self.cursor)
@@ -560,7 +563,7 @@ class ClientPlayer:
     def _event_picked(self, event: viser.GuiEvent) -> None:
         k = self.event_labels.index(self.event_pick.value) - 1
         if k >= 0:
-            self.seek(self.session.events[k].t)
+            self.seek(self.review.events[k].t)
 
     def _range_changed(self, event: viser.GuiEvent) -> None:
         a, b = (float(v) for v in self.range_slider.value)
@@ -573,7 +576,7 @@ class ClientPlayer:
 
     def _draw_trails(self) -> None:
         """The trails of the range, drawn anew (their number of segments changes)."""
-        s, c = self.session, self.compare
+        s, c = self.review, self.compare
         a, b = self.range
         self._show_trail("/viewer/trail", trail(s, s.rows(a, b)), 4.0)
         empty = (np.zeros((0, 2, 3)), np.zeros((0, 2, 3), dtype=np.uint8))
@@ -591,11 +594,11 @@ class ClientPlayer:
             name, segments, colours, thickness=px, thickness_units="screen", visible=visible
         )
 
-    # ---------------------------------------------------------------- session
-    def set_compare(self, session: Session | None, align: Align = "start") -> None:
-        """Overlay ``session`` (None: none), aligned at ``align`` in both."""
-        self.compare = session
-        self.offset = 0.0 if session is None else session.first(align) - self.session.first(align)
+    # ---------------------------------------------------------------- review
+    def set_compare(self, review: Review | None, align: Align = "start") -> None:
+        """Overlay ``review`` (None: none), aligned at ``align`` in both."""
+        self.compare = review
+        self.offset = 0.0 if review is None else review.first(align) - self.review.first(align)
         self._add_plots()
         self._draw_trails()
         self.seek(self.cursor)
@@ -608,19 +611,19 @@ class ClientPlayer:
             self.set_compare(None)
             return
         try:
-            session = self.viewer.session(self.viewer.path_of(name))
+            review = self.viewer.review(self.viewer.path_of(name))
         except RecordingError as exc:
             self._tell("Cannot compare", str(exc))
             return
-        self.set_compare(session, cast(Align, self.align.value))
+        self.set_compare(review, cast(Align, self.align.value))
 
     def _open(self, event: viser.GuiEvent) -> None:
         try:
-            session = self.viewer.session(self.viewer.path_of(self.pick.value))
+            review = self.viewer.review(self.viewer.path_of(self.pick.value))
         except RecordingError as exc:
             self._tell("Cannot open", str(exc))
             return
-        self.viewer.rebuild(self.client, session)
+        self.viewer.rebuild(self.client, review)
 
     def _unlock(self, event: viser.GuiEvent) -> None:
         if not secrets.compare_digest(self.token.value.strip(), self.viewer.token):
@@ -633,14 +636,14 @@ class ClientPlayer:
         if not self.instructor:
             self._tell("Instructor only", "Deleting a recording needs the instructor token.")
             return
-        path = self.session.recording.path
+        path = self.review.recording.path
         if path is None:
             return
         self.viewer.delete(path)
         self._tell("Deleted", f"{path.name} was deleted.", colour="blue")
 
     def _export(self, event: viser.GuiEvent, kind: str) -> None:
-        s = self.session
+        s = self.review
         a, b = self.range
         if kind == "html" and b - a > MAX_HTML_S:
             self._tell(
@@ -650,15 +653,9 @@ class ClientPlayer:
             )
             return
         name = f"{Path(s.name).stem}_{a:.1f}-{b:.1f}s.{kind}"
-        t0 = float(s.recording.data["t"][0])
         with tempfile.TemporaryDirectory(prefix="tchi-export-") as folder:
             out = Path(folder) / name
-            if kind == "csv":
-                s.recording.to_csv(out, t0 + a, t0 + b)
-            elif kind == "mcap":
-                export_mcap(s.recording, out, t0 + a, t0 + b, events=_absolute(s.events, t0))
-            else:
-                export_html(s, out, a, b)
+            export_recording(s, out, cast(ExportFormat, kind), a, b)
             content = out.read_bytes()
         self.client.send_file_download(name, content, save_immediately=True)
 
@@ -670,7 +667,7 @@ def _absolute(events: list[Event], t0: float) -> list[Event]:
     return [replace(e, t=e.t + t0) for e in events]
 
 
-class SessionViewer:
+class RecordingViewer:
     """A viser server that plays recorded sessions back in the browser (module docstring).
 
     Args:
@@ -696,15 +693,15 @@ class SessionViewer:
         self.folder = Path(recordings) if recordings is not None else recordings_dir()
         self.token = instructor_token or secrets.token_urlsafe(9)
         self.lock = threading.RLock()
-        self._sessions: dict[Path, tuple[tuple[int, int] | None, Session]] = {}
+        self._reviews: dict[Path, tuple[tuple[int, int] | None, Review]] = {}
         self.paths = [Path(p).resolve() for p in paths]
         for p in self.paths:
-            self.session(p)  # a bad file is an error now, before serving
+            self.review(p)  # a bad file is an error now, before serving
         self.players: dict[int, ClientPlayer] = {}
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         files = self.files()
         if files:  # where a browser's camera starts: the live app's default view of the scene
-            scene = self.session(files[0]).scene
+            scene = self.review(files[0]).scene
             view = "Student" if scene.anatomy is not None else "Device"
             pose = camera_pose(view, scene, np.asarray(scene.start, dtype=float))
             camera = self.server.initial_camera
@@ -741,7 +738,7 @@ class SessionViewer:
                 return p
         raise RecordingError(f"{name}: no such recording")
 
-    def session(self, path: str | Path) -> Session:
+    def review(self, path: str | Path) -> Review:
         """The opened recording at ``path``, shared by the browsers; opened again when the
         file has changed (a session still being recorded has grown)."""
         path = Path(path).resolve()
@@ -751,32 +748,32 @@ class SessionViewer:
         except OSError:
             stamp = None
         with self.lock:
-            cached = self._sessions.get(path)
+            cached = self._reviews.get(path)
             if cached is None or cached[0] != stamp:
-                self._sessions[path] = (stamp, Session.open(path))
-            return self._sessions[path][1]
+                self._reviews[path] = (stamp, Review.open(path))
+            return self._reviews[path][1]
 
-    def open(self, path: str | Path) -> Session:
+    def open(self, path: str | Path) -> Review:
         """Make ``path`` the recording new browsers open first."""
-        session = self.session(path)
+        review = self.review(path)
         self.paths = [Path(path).resolve(), *[p for p in self.paths if p != Path(path).resolve()]]
-        return session
+        return review
 
     def delete(self, path: Path) -> None:
         """Delete a recording (and its notes); browsers showing it keep their copy."""
         with self.lock:
-            self._sessions.pop(path, None)
+            self._reviews.pop(path, None)
             self.paths = [p for p in self.paths if p != path]
         path.unlink(missing_ok=True)
         notes_path(path).unlink(missing_ok=True)
 
-    def rebuild(self, client: viser.ClientHandle, session: Session) -> None:
-        """Show ``session`` in ``client``'s browser (its scene and panels built anew)."""
+    def rebuild(self, client: viser.ClientHandle, review: Review) -> None:
+        """Show ``review`` in ``client``'s browser (its scene and panels built anew)."""
         with self.lock:
             self.players.pop(client.client_id, None)
         client.scene.reset()
         client.gui.reset()
-        player = ClientPlayer(self, client, session)
+        player = ClientPlayer(self, client, review)
         with self.lock:
             self.players[client.client_id] = player
 
@@ -784,17 +781,17 @@ class SessionViewer:
         files = self.files()
         if not files:
             client.gui.add_markdown(
-                f"**No recordings yet.** `tchi-web serve` records each session into "
+                f"**No recordings yet.** `tchi-web serve` records each review into "
                 f"{self.folder}; `tchi-web simulate --out FILE.tchi` makes one offline."
             )
             return
         try:
-            session = self.session(files[0])
+            review = self.review(files[0])
         except RecordingError as exc:
             client.add_notification("Cannot open", str(exc), color="red")
             return
-        compare = self.session(self.paths[1]) if len(self.paths) > 1 else None
-        player = ClientPlayer(self, client, session, compare)
+        compare = self.review(self.paths[1]) if len(self.paths) > 1 else None
+        player = ClientPlayer(self, client, review, compare)
         with self.lock:
             self.players[client.client_id] = player
 
@@ -829,7 +826,7 @@ def free_port() -> int:
 
 
 def export_html(
-    session: Session,
+    review: Review,
     path: str | Path,
     t_from: float = 0.0,
     t_to: float | None = None,
@@ -839,26 +836,54 @@ def export_html(
     """Write one self-contained HTML file that replays the range ``t_from``..``t_to`` (s from
     the start) of the session's 3D scene at ``fps`` frames per second, in any browser, with no
     server (viser's scene serializer and its client, inlined). Returns the frames written."""
-    t_to = session.duration_s if t_to is None else min(t_to, session.duration_s)
+    t_to = review.duration_s if t_to is None else min(t_to, review.duration_s)
     quiet = contextlib.redirect_stdout(io.StringIO())  # viser's banner: not for an export
     with quiet:
         server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     try:
-        view = SceneView(server, session.scene, draggable=False, show_force_set=False)
-        segments, colours = trail(session, session.rows(t_from, t_to))
+        view = SceneView(server, review.scene, draggable=False, show_force_set=False)
+        segments, colours = trail(review, review.rows(t_from, t_to))
         if len(segments):
             server.scene.add_line_segments(
                 "/viewer/trail", segments, colours, thickness=3.0, thickness_units="screen"
             )
-        k0 = session.row_at(t_from)
-        view.update(session.display(k0))
+        k0 = review.row_at(t_from)
+        view.update(review.display(k0))
         serializer = server.get_scene_serializer()
         frames = max(1, round((t_to - t_from) * fps))
         for i in range(frames + 1):
-            view.update(session.display(session.row_at(t_from + i / fps)))
+            view.update(review.display(review.row_at(t_from + i / fps)))
             serializer.insert_sleep(1.0 / fps)
         Path(path).write_text(serializer.as_html())
     finally:
         with contextlib.redirect_stdout(io.StringIO()):
             server.stop()
     return frames + 1
+
+
+ExportFormat = Literal["csv", "mcap", "html"]
+EXPORT_FORMATS: tuple[ExportFormat, ...] = ("csv", "mcap", "html")
+
+
+def export_recording(
+    review: Review,
+    path: str | Path,
+    kind: ExportFormat,
+    t_from: float = 0.0,
+    t_to: float | None = None,
+    *,
+    fps: float = 15.0,
+) -> int:
+    """Export the range ``t_from``..``t_to`` (s from the recording's start) of an opened
+    recording as ``kind``: CSV rows (`Recording.to_csv`), MCAP messages with its events
+    (`export_mcap`) or an HTML replay (`export_html`, ``fps`` frames per second). The one export
+    of ``tchi-web export`` and the viewer's buttons; returns the rows, messages or frames
+    written."""
+    t0 = float(review.recording.data["t"][0])
+    t_to = review.duration_s if t_to is None else t_to
+    if kind == "csv":
+        return review.recording.to_csv(path, t0 + t_from, t0 + t_to)
+    if kind == "mcap":
+        events = _absolute(review.events, t0)
+        return export_mcap(review.recording, path, t0 + t_from, t0 + t_to, events=events)
+    return export_html(review, path, t_from, t_to, fps=fps)

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,6 +33,14 @@ from tchi_web.training.adaptive import (
     Method,
     Procedure,
     make_procedure,
+)
+from tchi_web.training.results import (
+    KINDS,
+    MIN_SCORED_TRIALS,
+    TOUCH_RADIUS_M,
+    Kind,
+    SessionResult,
+    TrialResult,
 )
 
 if TYPE_CHECKING:
@@ -51,14 +59,8 @@ __all__ = [
     "TrialResult",
 ]
 
-Kind = Literal["practice", "test", "demo"]
-KINDS: tuple[Kind, ...] = ("practice", "test", "demo")
 REGION_RADIUS_M = 0.02
 """Radius of the abnormal region, m (the sites are 45 mm apart along the spine, 63 mm across)."""
-MIN_SCORED_TRIALS = 10
-"""A session ended with fewer answers than this gets no Weber fraction (too few to say)."""
-TOUCH_RADIUS_M = 0.015
-"""A site counts as touched while the finger is in contact within this distance of it, m."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -102,50 +104,6 @@ class Feedback:
             f"Not {self.answer}: the region was at {self.true_site} ({self.difference:.0%} "
             "stiffer)."
         )
-
-
-@dataclass(frozen=True, kw_only=True)
-class TrialResult:
-    """What is kept of one answered trial (SI units).
-
-    Attributes:
-        number, site, difference, started: as in `Trial`.
-        answer, correct: the site named and whether it was the right one.
-        time_s: detection time, from the trial's start to the answer, s.
-        path_m: length of the fingertip's path during the trial, m.
-        peak_force_n, mean_force_n: peak and mean rendered force in contact, N.
-        touched: site -> time in contact within `TOUCH_RADIUS_M` of it, s.
-    """
-
-    number: int
-    site: str
-    difference: float
-    started: float
-    answer: str
-    correct: bool
-    time_s: float
-    path_m: float
-    peak_force_n: float
-    mean_force_n: float
-    touched: dict[str, float] = field(default_factory=dict)
-
-
-@dataclass(frozen=True, kw_only=True)
-class SessionResult:
-    """A session's score: the Weber fraction (the 70.7% point, see `tchi_web.training.adaptive`)
-    and its 95% interval (None for a demo, or with fewer than `MIN_SCORED_TRIALS` answers),
-    accuracy (fraction correct),
-    mean detection time (s) and the trials."""
-
-    student: str
-    kind: Kind
-    method: str
-    weber_fraction: float | None
-    weber_ci: tuple[float, float] | None
-    accuracy: float
-    mean_time_s: float
-    trials: list[TrialResult]
-    session_id: int | None = None
 
 
 class _Tracker:

@@ -27,7 +27,7 @@ import sqlalchemy.exc
 from sqlalchemy.engine import Connection, Engine
 
 from tchi_web.core import TchiError
-from tchi_web.training.session import SessionResult, TrialResult
+from tchi_web.training.results import SessionResult, TrialResult
 
 __all__ = [
     "MIGRATIONS",

@@ -1,0 +1,528 @@
+"""The station: the one owner of the app's state, and every change to it (no viser here).
+
+A station is one device at one place: the scene's settings as they stand (base, limits,
+hardware, strategy), the force panel's settings, the guided tour, the simulated hand, the
+instructors, the recording under way, and the servo loop, whose published state (`state`,
+`stats`) it mirrors for everyone else. Panels, the trainer and the session viewer read it and
+change it only through its methods; each change sends the settings to the servo process and
+tells the station's listeners (`subscribe`) what changed, so that the viser side
+(`tchi_web.app.server`) redraws the 3D scene and puts every browser's widgets in step.
+
+It is usable without a browser or a viser server: a test or a notebook can build one, start
+its loop, change its settings and read what it would show (`compute_display`).
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from tchi_web.core import (
+    ForceCheck,
+    ForceSet,
+    Geometry,
+    Strategy,
+    TchiError,
+    TensionLimits,
+    VecLike,
+    available_force_set,
+    check_force,
+    evaluate_workspace,
+    forward_kinematics,
+    grid_points,
+    map_force,
+)
+from tchi_web.devices import (
+    LoopProcess,
+    Mode,
+    add_note,
+    parse_device_uri,
+    recordings_dir,
+    scene_meta,
+)
+from tchi_web.devices.process import PlaceFinger, Record, SetGeometry, SetLimits, SetStrategy
+from tchi_web.haptics import Scene, load_scene
+
+__all__ = [
+    "HISTORY_S",
+    "PAPER_FORCES",
+    "PAPER_POSE_LENGTHS",
+    "QUANTITIES",
+    "Change",
+    "Display",
+    "ForceSource",
+    "History",
+    "Station",
+    "WorkspaceSlice",
+]
+
+PAPER_POSE_LENGTHS = (0.4, 0.6, 1.0)
+"""The paper's example pose: cable lengths, m (eq. 4 gives P = (-0.525, 0.2747, -0.0944) m)."""
+PAPER_FORCES = ((0.1, 1.0, 0.2), (-0.5, -1.0, -0.5), (-0.3, -0.9, -0.2))
+"""The paper's Examples 1-3: desired forces, N."""
+HISTORY_S = 5.0
+"""The live plots show the last this many seconds."""
+WORKSPACE_GRID = 120
+"""Points per side of a workspace slice."""
+WORKSPACE_MARGIN_M = 0.1
+"""A workspace slice reaches this far past the base triangle, m."""
+QUANTITIES = ("feasible", "largest force", "inscribed radius", "condition number")
+"""What a workspace slice can show."""
+
+ForceSource = Literal["contact", "typed"]
+Change = Literal["geometry", "force_set", "settings", "tour"]
+"""What a listener is told: the base moved (redraw it), the force set was shown or hidden, any
+setting changed (sync the widgets), the tour moved on (frame the cameras for it)."""
+
+
+@dataclass(frozen=True)
+class Display:
+    """Everything the 3D scene shows at one instant (SI units): fingertip (3,) m, desired and
+    rendered force (3,) N, tensions (3,) N, the feasibility check and the force set at P."""
+
+    position: np.ndarray
+    desired: np.ndarray
+    rendered: np.ndarray
+    tensions: np.ndarray
+    check: ForceCheck | None
+    force_set: ForceSet | None
+
+
+@dataclass(frozen=True)
+class History:
+    """The recent displayed states, oldest first: times (N,) s (monotonic), positions (N, 3) m,
+    rendered forces (N, 3) N and tensions (N, 3) N."""
+
+    t: np.ndarray
+    position: np.ndarray
+    rendered: np.ndarray
+    tensions: np.ndarray
+
+
+@dataclass(frozen=True)
+class WorkspaceSlice:
+    """A computed workspace slice: points (N, 3) m, their colours (N, 3) uint8, the legend
+    (markdown) and a one-line summary."""
+
+    points: np.ndarray
+    colours: np.ndarray
+    legend: str
+    summary: str
+
+
+class Station:
+    """The app's state and its changes (see the module docstring).
+
+    Args:
+        scene_path: scene file.
+        device: device URI (see `tchi_web.devices.registry`); by default the simulated
+            fingertip, running the scripted palpation session on a scene with the back.
+        mode: servo control mode.
+        instructor_token: the token that unlocks the instructor role (random if None).
+        record: record from the start (`start`) into ``recordings`` (default
+            `recordings_dir`).
+        history_rows: how many displayed states `history` keeps.
+    """
+
+    def __init__(
+        self,
+        scene_path: str | Path,
+        *,
+        device: str | None = None,
+        mode: Mode = "force",
+        instructor_token: str | None = None,
+        record: bool = True,
+        recordings: str | Path | None = None,
+        history_rows: int = 200,
+    ):
+        self.scene: Scene = load_scene(scene_path)
+        if device is None:  # live from the start: the simulated student palpates the back
+            device = "sim?script=palpate" if self.scene.anatomy is not None else "sim"
+        uri = parse_device_uri(device)
+        self.device = device
+        self.simulated = uri.scheme == "sim"
+        self.script = uri.options.get("script", "hold") if self.simulated else None
+        self.mode: Mode = mode
+        self.token = instructor_token or secrets.token_urlsafe(9)
+        self.recordings = Path(recordings) if recordings is not None else recordings_dir()
+        self.recording: Path | None = None  # the file being recorded
+        self._record_at_start = record
+        self.loop = LoopProcess(
+            self.scene.path or scene_path,
+            device,
+            mode=mode,
+            start=self.scene.start,
+            objects=[o.name for o in self.scene.objects],
+        )
+        self.lock = threading.RLock()  # guards the state below
+        demo = self.scene.demo_force
+        self.force_source: ForceSource = "typed" if demo is not None else "contact"
+        self.typed_force = np.zeros(3) if demo is None else np.asarray(demo, dtype=float)
+        self.show_force_set = demo is not None  # shown for the paper's demos; a toggle else
+        self.last_verdict: tuple[float, str] | None = None  # (monotonic s, the read-out)
+        self.hand_held = False  # an instructor holds the simulated hand at a point
+        self.workspace_legend = ""
+        self.tour_step = 0  # the paper example shown by the tour (0: the scene's own)
+        self.display: Display | None = None  # the last state shown
+        self.instructors: set[int] = set()  # the client ids that unlocked the role
+        self._own = self._settings()
+        self._history: deque = deque(maxlen=history_rows)
+        self._listeners: list[Callable[[Change], None]] = []
+
+    # ------------------------------------------------------------- life
+    def subscribe(self, listener: Callable[[Change], None]) -> None:
+        """Call ``listener`` after every change, with what changed."""
+        self._listeners.append(listener)
+
+    def _tell(self, *changes: Change) -> None:
+        for change in changes:
+            for listener in list(self._listeners):
+                listener(change)
+
+    def start(self) -> str:
+        """Start the servo loop (raises `DeviceError` when the device cannot be opened) and, if
+        asked, the recording; returns "" or why it could not record."""
+        self.loop.start()
+        if self._record_at_start:
+            try:
+                self.start_recording()
+            except TchiError as exc:  # serve on, unrecorded, and say why
+                return str(exc)
+        return ""
+
+    def stop(self) -> None:
+        """Cables to t_min (the loop's last command) and the loop stopped."""
+        self.loop.stop()
+
+    # ------------------------------------------------------------- recording
+    def start_recording(self) -> Path:
+        """Record every tick from now on into a new file of ``recordings``
+        (``YYYYmmdd-HHMMSS-<scene>.tchi``, which the servo process creates within
+        `COMMAND_POLL_TICKS` ticks); returns its path.
+
+        Raises:
+            TchiError: the folder cannot be written.
+        """
+        stem = time.strftime("%Y%m%d-%H%M%S") + "-" + Path(self.scene.path or "scene").stem
+        path = self.recordings / f"{stem}.tchi"
+        k = 1
+        while path.exists():
+            k += 1
+            path = self.recordings / f"{stem}-{k}.tchi"
+        try:
+            self.recordings.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise TchiError(f"cannot record into {self.recordings}: {exc.strerror}") from None
+        if not os.access(self.recordings, os.W_OK):
+            raise TchiError(f"cannot record into {self.recordings}: not writable")
+        meta = scene_meta(
+            self.scene, device=self.device, mode=self.mode, rate_hz=1.0 / self.loop.period
+        )
+        with self.lock:
+            self.loop.send(Record(str(path), meta))
+            self.recording = path
+        self._tell("settings")
+        return path
+
+    def stop_recording(self) -> None:
+        """End the recording under way (the file is complete once the loop has taken it)."""
+        with self.lock:
+            if self.recording is not None:
+                self.loop.send(Record(None))
+                self.recording = None
+        self._tell("settings")
+
+    def note(self, kind: str, text: str, **fields: Any) -> None:
+        """Add a note to the recording under way at the loop's current time (see
+        `tchi_web.devices.recording.add_note`)."""
+        state = self.loop.state
+        if self.recording is not None and state is not None:
+            add_note(self.recording, state.step.t, kind, text, **fields)
+
+    # ------------------------------------------------------------- roles
+    def is_instructor(self, client_id: int | None) -> bool:
+        """Whether the browser ``client_id`` has unlocked the instructor role."""
+        with self.lock:
+            return client_id is not None and client_id in self.instructors
+
+    def unlock(self, client_id: int, token: str) -> bool:
+        """Grant the browser ``client_id`` the instructor role if ``token`` is right."""
+        if not secrets.compare_digest(token.strip(), self.token):
+            return False
+        with self.lock:
+            self.instructors.add(client_id)
+        return True
+
+    def forget(self, client_id: int) -> None:
+        """A browser left: it is no instructor any more."""
+        with self.lock:
+            self.instructors.discard(client_id)
+
+    # ------------------------------------------------------------- settings
+    def set_geometry(self, lx: float, lz: float) -> None:
+        """New base lengths, m: the model, the simulated device and the drawing follow.
+
+        Raises:
+            ValueError: lengths a `Geometry` cannot have.
+        """
+        g = Geometry(lx=lx, lz=lz)
+        with self.lock:
+            self.scene.geometry = g
+            self.loop.send(SetGeometry(g))
+        self._tell("geometry", "settings")
+
+    def set_limits(self, t_min: float, t_max: float, pulley_radius_m: float) -> None:
+        """New tension limits (N) and pulley radius (m); t_max is capped by the motors.
+
+        Raises:
+            ValueError: limits a `TensionLimits` cannot have.
+        """
+        hw = replace(self.scene.hardware, pulley_radius_m=pulley_radius_m)
+        limits = TensionLimits(t_min=t_min, t_max=min(t_max, hw.t_max))
+        with self.lock:
+            self.scene.hardware, self.scene.limits = hw, limits
+            self.loop.send(SetLimits(limits, hw))
+        self._tell("settings")
+
+    def set_force(
+        self,
+        *,
+        source: ForceSource,
+        typed: VecLike,
+        strategy: Strategy,
+        show_force_set: bool,
+    ) -> ForceCheck | None:
+        """The force panel's settings; returns the typed force's check (None when contact
+        drives the force, or on the base plane)."""
+        with self.lock:
+            self.force_source = source
+            self.typed_force = np.array(typed, dtype=float)
+            if strategy != self.scene.strategy:
+                self.scene.strategy = strategy
+                self.loop.send(SetStrategy(strategy))
+            self.show_force_set = bool(show_force_set)
+            check = self.compute_display().check
+        self._tell("force_set", "settings")
+        return check if source == "typed" else None
+
+    def _settings(self) -> tuple:
+        s = self.scene
+        return (
+            s.geometry,
+            s.limits,
+            s.hardware,
+            s.strategy,
+            self.force_source,
+            self.typed_force.copy(),
+            self.show_force_set,
+        )
+
+    # ------------------------------------------------------------- the hand
+    def set_fingertip(self, position: VecLike) -> None:
+        """Where the simulated user's hand takes the finger, m."""
+        self.hand_held = True
+        self.loop.set_target(position)
+
+    def resume_script(self) -> None:
+        """Give the simulated hand back to its script after a drag."""
+        self.hand_held = False
+        self.loop.release_hand()
+
+    # ------------------------------------------------------------- the tour
+    def back_to_the_scene(self) -> None:
+        """Undo the tour: the scene's own base, limits, hardware, strategy and forces, the hand
+        given back to its script (or the finger put back at the start)."""
+        geometry, limits, hardware, strategy, source, typed, force_set = self._own
+        with self.lock:
+            self.scene.geometry, self.scene.strategy = geometry, strategy
+            self.scene.hardware, self.scene.limits = hardware, limits
+            self.force_source, self.typed_force = source, typed.copy()
+            self.show_force_set = force_set
+            self.tour_step = 0
+        self.loop.send(SetGeometry(geometry))
+        self.loop.send(SetLimits(limits, hardware))
+        self.loop.send(SetStrategy(strategy))
+        start = (float(self.scene.start[0]), float(self.scene.start[1]), float(self.scene.start[2]))
+        self.loop.send(PlaceFinger(start))
+        self.loop.set_target(start)
+        if self.script in ("push", "palpate"):
+            self.resume_script()
+        self.hand_held = False
+        self._tell("geometry", "force_set", "settings", "tour")
+
+    def show_paper_example(self, k: int) -> None:
+        """The paper's example k (1-3): Lx 0.8, Lz 0.9, t_min 0, its pose and force."""
+        self.set_geometry(0.8, 0.9)
+        self.set_limits(0.0, self.scene.limits.t_max, self.scene.hardware.pulley_radius_m)
+        pose = forward_kinematics(self.scene.geometry, PAPER_POSE_LENGTHS)
+        position = (float(pose[0]), float(pose[1]), float(pose[2]))
+        self.loop.send(PlaceFinger(position))
+        self.set_fingertip(position)
+        with self.lock:
+            self.force_source = "typed"
+            self.typed_force = np.array(PAPER_FORCES[k - 1])
+            self.tour_step = k
+        self._tell("settings", "tour")
+
+    def tour_caption(self) -> str:
+        """What the tour's current step shows and why (the scene's caption before it starts)."""
+        k = self.tour_step
+        if k == 0:
+            return self.scene.caption or (
+                "A guided tour of the paper's three examples at L = (0.4, 0.6, 1.0) m: press "
+                "Example 1, 2, 3; Back to the scene restores this scene's own settings."
+            )
+        g = self.scene.geometry
+        pose = forward_kinematics(g, PAPER_POSE_LENGTHS)
+        force = PAPER_FORCES[k - 1]
+        check = check_force(g, pose, force)  # the paper's test: tensions > 0
+        t = ", ".join(f"{v:+.3f}" for v in check.tensions)
+        head = (
+            f"**Example {k}**: P = ({pose[0]:.3f}, {pose[1]:.3f}, {pose[2]:.3f}) m, "
+            f"F = ({force[0]:g}, {force[1]:g}, {force[2]:g}) N, T = ({t}) N. "
+        )
+        if not check.L > 0:
+            why = (
+                f"L = {check.L:+.3f} m < 0: F points away from the base, its line meets "
+                "y = 0 behind the fingertip; cables only pull towards the base, so no "
+                "tensions render it."
+            )
+        elif not check.projection_feasible:
+            why = (
+                f"Its line meets y = 0 at P_int = ({check.x0:+.3f}, 0, {check.z0:+.3f}) m, "
+                "outside the base triangle (the red point): a cable would have to push."
+            )
+        else:
+            why = (
+                f"Its line meets y = 0 at P_int = ({check.x0:+.3f}, 0, {check.z0:+.3f}) m, "
+                "inside the base triangle (the green point): all three cables pull."
+            )
+            weakest = float(min(check.tensions))
+            if weakest < 0.22:
+                why += (
+                    f" With the experiment's t_min = 0.22 N it would still fail: a cable "
+                    f"would carry only {weakest:.3f} N."
+                )
+        return head + why
+
+    # ------------------------------------------------------------- the workspace
+    def workspace_slice(
+        self,
+        direction: np.ndarray,
+        y: float,
+        quantity: str,
+        progress: Callable[[float], None] = lambda fraction: None,
+    ) -> WorkspaceSlice:
+        """A slice of the workspace at ``y`` (m) for a force along ``direction`` (3,), showing
+        one of `QUANTITIES`; ``progress`` gets the fraction done. Sets the legend.
+
+        Raises:
+            TchiError: an unknown quantity or a zero direction.
+        """
+        if quantity not in QUANTITIES:
+            raise TchiError(f"quantity must be one of {', '.join(QUANTITIES)}, got {quantity!r}")
+        norm = float(np.linalg.norm(direction))
+        if not (np.all(np.isfinite(direction)) and norm > 0):
+            raise TchiError("the direction must not be zero")
+        with self.lock:
+            g, limits = self.scene.geometry, self.scene.limits
+        m, n = WORKSPACE_MARGIN_M, WORKSPACE_GRID
+        xs = np.linspace(-g.lx - m, m, n)
+        zs = np.linspace(-g.lz - m, m, n)
+        points = grid_points(xs, [y], zs)
+        parts = []
+        chunks = np.array_split(points, 10)
+        for k, chunk in enumerate(chunks):
+            parts.append(evaluate_workspace(g, chunk, direction, limits))
+            progress((k + 1) / len(chunks))
+        values = {
+            "feasible": np.concatenate([p.feasible for p in parts]).astype(float),
+            "largest force": np.concatenate([p.max_force for p in parts]),
+            "inscribed radius": np.concatenate([p.inscribed_radius for p in parts]),
+            "condition number": np.log10(np.concatenate([p.condition for p in parts])),
+        }[quantity]
+        finite = np.where(np.isfinite(values), values, np.nan)
+        lo, hi = float(np.nanmin(finite)), float(np.nanmax(finite))
+        s = np.nan_to_num((finite - lo) / (hi - lo if hi > lo else 1.0))
+        colours = np.column_stack([255 * s, 80 + 100 * (1 - s), 255 * (1 - s)]).astype(np.uint8)
+        d = direction / norm
+        where = f"at y = {y:g} m for a force along ({d[0]:+.2f}, {d[1]:+.2f}, {d[2]:+.2f})"
+        if quantity == "feasible":
+            legend = (
+                f"Slice {where}: **red** where some force along it can be rendered "
+                "within the limits, **blue** where none can."
+            )
+        else:
+            unit = {"largest force": " N", "inscribed radius": " N", "condition number": " (log10)"}
+            legend = (
+                f"Slice {where}: {quantity} from **blue** {lo:.3g}{unit[quantity]} to **red** "
+                f"{hi:.3g}{unit[quantity]}."
+            )
+        with self.lock:
+            self.workspace_legend = legend
+        self._tell("settings")
+        summary = f"{quantity} at y = {y:g} m: from {lo:.3g} to {hi:.3g}"
+        return WorkspaceSlice(points, colours, legend, summary)
+
+    def clear_workspace_legend(self) -> None:
+        """The workspace slice is gone: so is its legend."""
+        with self.lock:
+            self.workspace_legend = ""
+        self._tell("settings")
+
+    # ------------------------------------------------------------- what is shown
+    def compute_display(self) -> Display:
+        """What the 3D scene shows now: the loop's latest tick, or the typed force mapped at
+        the fingertip (Examples 1-3), with its feasibility check and force set."""
+        st = self.loop.state
+        scene = self.scene
+        step = None if st is None else st.step
+        p = np.asarray(step.position if step is not None else scene.start, dtype=float)
+        g, limits = scene.geometry, scene.limits
+        if self.force_source == "typed":
+            desired = self.typed_force.copy()
+            try:
+                mapped = map_force(g, p, desired, limits, scene.strategy)
+                rendered, tensions = mapped.force, mapped.tensions
+            except TchiError:  # on the base plane
+                rendered, tensions = np.zeros(3), np.full(3, limits.t_min)
+        elif step is not None:
+            desired, rendered = np.asarray(step.desired), np.asarray(step.rendered)
+            tensions = np.asarray(step.tensions)
+        else:
+            desired, rendered, tensions = np.zeros(3), np.zeros(3), np.full(3, limits.t_min)
+        try:
+            check = check_force(g, p, desired, limits)
+            force_set = available_force_set(g, p, limits) if self.show_force_set else None
+        except TchiError:  # on the base plane
+            check, force_set = None, None
+        return Display(p, desired, rendered, tensions, check, force_set)
+
+    def shown(self, d: Display) -> None:
+        """``d`` was drawn: keep it as the current display and in the history."""
+        with self.lock:
+            self.display = d
+            self._history.append(
+                (time.monotonic(), d.position.copy(), d.rendered.copy(), d.tensions.copy())
+            )
+
+    @property
+    def history(self) -> History:
+        """The last `HISTORY_S` seconds of displayed states."""
+        with self.lock:
+            rows = list(self._history)
+        if rows:  # a slow publisher keeps older rows: show the last HISTORY_S seconds only
+            rows = [r for r in rows if r[0] >= rows[-1][0] - HISTORY_S]
+        if not rows:
+            empty = np.zeros((0, 3))
+            return History(np.zeros(0), empty, empty, empty)
+        return History(*(np.array([r[k] for r in rows]) for k in range(4)))
