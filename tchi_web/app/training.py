@@ -27,7 +27,7 @@ import viser.uplot
 
 from tchi_web.app.panels import ForcePanel, Host, Panel, RolePanel, SessionsPanel, ViewPanel
 from tchi_web.core import TchiError
-from tchi_web.devices.process import SetRegions
+from tchi_web.devices.process import ResetMetrics, SetRegions
 from tchi_web.haptics.scene import HapticStep
 from tchi_web.training.adaptive import CRITERION, Method
 from tchi_web.training.session import (
@@ -177,7 +177,12 @@ class Trainer:
                 return
             start = self.trial_start
             elapsed = 0.0 if start is None else time.monotonic() - start
-            self.feedback = feedback = session.answer(site, elapsed)
+            metrics = (  # before the finger has left the skin, the trial has not started
+                self.host.station.loop.metrics(list(session.sites))
+                if self.phase == "trial"
+                else None
+            )
+            self.feedback = feedback = session.answer(site, elapsed, metrics)
             verdict = "right" if feedback.correct else f"wrong, it was {feedback.true_site}"
             self.host.station.note(
                 "answer",
@@ -211,15 +216,16 @@ class Trainer:
         self.host.sync_widgets()
 
     def tick(self, step: HapticStep) -> None:
-        """One published state (called at the app's update rate, under its lock)."""
+        """One published state (called at the app's update rate, under its lock): the trial
+        starts once the finger is off the skin; what the finger does during it is followed
+        by the servo process, from every tick (`ResetMetrics`, `LoopProcess.metrics`)."""
         session = self.session
         if session is None:
             return
         now = time.monotonic()
         if self.phase == "waiting" and not step.in_contact:
             self.phase, self.trial_start = "trial", now
-        if self.phase == "trial":
-            session.observe(now, step)
+            self.host.station.loop.send(ResetMetrics())  # the servo process follows the trial
         if self.phase == "feedback" and self.feedback and not self.feedback.correct:
             dt = 0.0 if self._last_t is None else now - self._last_t
             truth = session.sites[self.feedback.true_site]

@@ -45,7 +45,13 @@ from tchi_web.devices.registry import extension_modules as device_extensions
 from tchi_web.devices.servo import LoopStats, ServoLoop
 from tchi_web.haptics.objects import extension_modules as object_extensions
 from tchi_web.haptics.render import Region
-from tchi_web.haptics.scene import HapticStep
+from tchi_web.haptics.scene import (
+    TOUCH_RADIUS_M,
+    ContactMetrics,
+    ContactTotals,
+    HapticStep,
+    contact_totals,
+)
 
 __all__ = [
     "STATE_DTYPE",
@@ -54,6 +60,7 @@ __all__ = [
     "PlaceFinger",
     "Record",
     "ReleaseHand",
+    "ResetMetrics",
     "Seqlock",
     "SetGeometry",
     "SetLimits",
@@ -63,6 +70,8 @@ __all__ = [
     "Stop",
 ]
 
+SITES = 12
+"""The shared row keeps the dwell time of this many points: the back's candidate sites."""
 COMMAND_POLL_TICKS = 20
 """The child takes queued commands every this many ticks (20 ms at 1 kHz)."""
 READ_PATIENCE_S = 0.002
@@ -81,9 +90,16 @@ STATE_DTYPE = np.dtype(
         ("fifo", "u1"),
         ("recoveries", "<u8"),
         ("running", "u1"),
+        ("path_m", "<f8"),
+        ("peak_n", "<f8"),
+        ("impulse_ns", "<f8"),
+        ("contact_s", "<f8"),
+        ("touched_s", "<f8", (SITES,)),
     ]
 )
-"""The shared row: a tick's `COLUMNS`, its ramp gain and safe flag, and the loop's counters."""
+"""The shared row: a tick's `COLUMNS`, its ramp gain and safe flag, the loop's counters, and
+the finger's `ContactMetrics` since the last `ResetMetrics` (path m, peak N, impulse N·s,
+contact s, and the time near each of the back's candidate sites, s)."""
 
 
 class Seqlock:
@@ -228,6 +244,16 @@ class PlaceFinger(LoopCommand):
 
 
 @dataclass(frozen=True)
+class ResetMetrics(LoopCommand):
+    """Start the finger's `ContactMetrics` again (a training trial starts)."""
+
+    def apply(self, loop: ServoLoop) -> None:
+        for observer in loop.observers:
+            if isinstance(observer, _Metrics):
+                observer.metrics.reset()
+
+
+@dataclass(frozen=True)
 class Record(LoopCommand):
     """Record every tick from now on to ``path`` (a ``.tchi``, its header holding ``meta``),
     ending the recording under way; ``path`` None ends it."""
@@ -248,6 +274,16 @@ class Record(LoopCommand):
 
 
 # ---------------------------------------------------------------------------------- child
+
+
+class _Metrics:
+    """The servo process's observer that feeds every tick to a `ContactMetrics`."""
+
+    def __init__(self, metrics: ContactMetrics):
+        self.metrics = metrics
+
+    def __call__(self, tick: TickState) -> None:
+        self.metrics.observe(tick.step.t, tick.step)
 
 
 def _child(
@@ -271,6 +307,12 @@ def _child(
         device.open()  # fail here, before "ready", if the device does not answer
         ring = PeriodRing(np.frombuffer(periods, dtype=np.float64))
         loop = ServoLoop(device, scene, mode=mode, rate_hz=rate_hz, periods=ring)
+        sites = scene.anatomy.sites if scene.anatomy is not None else {}
+        names = list(sites)[:SITES]
+        points = np.array([sites[n]["skin"] for n in names], dtype=float).reshape(-1, 3)
+        metrics = ContactMetrics(points, names, TOUCH_RADIUS_M)
+        loop.observers.append(_Metrics(metrics))
+        touched = np.zeros(SITES)
     except Exception as exc:  # any failure to start is reported to the parent, which raises
         replies.put(("error", f"{type(exc).__name__}: {exc}"))
         return
@@ -278,6 +320,7 @@ def _child(
 
     def row(tick: TickState, running: bool) -> tuple:
         st = loop.stats
+        touched[: len(metrics.touched)] = metrics.touched
         return (
             *tick_values(tick, objects),
             tick.gain,
@@ -289,6 +332,11 @@ def _child(
             priority_granted(st.priority),
             st.recoveries,
             running,
+            metrics.path_m,
+            metrics.peak_n,
+            metrics.impulse_ns,
+            metrics.contact_s,
+            touched,
         )
 
     def publish(loop: ServoLoop) -> None:
@@ -450,6 +498,16 @@ class LoopProcess:
             message=self._message if lost else "",
             priority="SCHED_FIFO" if r["fifo"] else "normal",
             recoveries=int(r["recoveries"]),
+        )
+
+    def metrics(self, names: Sequence[str]) -> ContactTotals | None:
+        """What the finger did since the last `ResetMetrics`, from every tick of the loop;
+        ``names``: the scene's candidate sites, in order (None before the first tick)."""
+        r = self._state.read()
+        if r is None:
+            return None
+        return contact_totals(
+            r["path_m"], r["peak_n"], r["impulse_ns"], r["contact_s"], list(names), r["touched_s"]
         )
 
     @property

@@ -1,10 +1,16 @@
 """The servo loop: a fixed-rate thread that reads the device, renders, maps and commands.
 
-Each tick (default 1 kHz): read the device's newest sample; forward kinematics (eq. 4) of its
-cable lengths; the controller (the paper's three modes: ``force`` renders the scene's contact
-forces, ``position`` pulls the fingertip towards a target point, ``combined`` does both); the
-feasibility filter `map_force` (on floats: `map_force_floats`); command the tensions; record
-the tick.
+Each tick (default 1 kHz) runs in three stages, as CHAI3D's haptic tool does:
+
+1. **read**: the device's newest sample (its faults, staleness and the recovery), and forward
+   kinematics (eq. 4) of its cable lengths;
+2. **compute**: the controller (the paper's three modes: ``force`` renders the scene's contact
+   forces, ``position`` pulls the fingertip towards a target point, ``combined`` does both),
+   the ramp-in, and the feasibility filter `render_force` (`map_force` on floats), the same
+   function `HapticPipeline.map` uses;
+3. **apply**: command the tensions, and hand the tick's `TickState` to the recorder and to
+   every observer (`ServoLoop.observers`: the training's `ContactMetrics`, say), so that
+   nothing that follows the finger misses a tick.
 
 Safety, as mature haptic SDKs do it: forces ramp in over ``ramp_s`` at start and after any
 fault, and the ramp only begins once the unramped force is small (a finger that starts inside
@@ -28,15 +34,14 @@ from tchi_web.core import (
     Geometry,
     HardwareSpec,
     ParameterError,
-    SingularPoseError,
     Strategy,
     TensionLimits,
     UnreachableError,
+    Vec3,
     VecLike,
     forward_kinematics,
-    map_force_floats,
 )
-from tchi_web.devices.device import HapticDevice
+from tchi_web.devices.device import DeviceSample, HapticDevice
 from tchi_web.devices.realtime import (
     PeriodRing,
     PeriodTally,
@@ -46,8 +51,8 @@ from tchi_web.devices.realtime import (
     wait_until,
 )
 from tchi_web.devices.recording import MODES, Mode, Recorder, TickState
-from tchi_web.haptics.render import Region
-from tchi_web.haptics.scene import HapticPipeline, HapticStep, Scene
+from tchi_web.haptics.render import Contact, Region
+from tchi_web.haptics.scene import HapticPipeline, HapticStep, Scene, render_force
 
 __all__ = ["LoopStats", "ServoLoop"]
 
@@ -229,6 +234,7 @@ class ServoLoop:
         self._armed = False
         self._last_x: tuple[float, float, float] | None = None
         self.after_tick: Callable[[ServoLoop], None] | None = None  # e.g. publish the state
+        self.observers: list[Callable[[TickState], None]] = []  # fed every tick's state
         self._pending_regions: tuple[Region, ...] | None = None
         self._spin_s = spin_margin_s("normal")
         self.recovery = Recovery(fault_limit, fault_window_s)
@@ -350,24 +356,61 @@ class ServoLoop:
         wait_until(deadline, self._spin_s)
 
     def _tick(self, t: float, stage_sum: dict[str, float]) -> None:
+        """One tick in stages, as CHAI3D's tool does: read the device, compute the force,
+        apply it (command the tensions and hand the tick to the observers)."""
         clock = time.perf_counter
-        device, scene = self.device, self.scene
         a = clock()
+        sample = self._read(t)
+        b = clock()
+        stage_sum["read"] += b - a
+        if sample is None:
+            return
+        x = self._locate(t, sample)
+        c = clock()
+        stage_sum["kinematics"] += c - b
+        if x is None:
+            return
+        desired, commanded, gain, deepest, name = self._desired(t, x)
+        d = clock()
+        stage_sum["contact"] += d - c
+        step = render_force(self.scene, t, x, desired, commanded, deepest, name)
+        e = clock()
+        stage_sum["map"] += e - d
+        if step is None:  # on the base plane
+            self._go_safe(t, int(sample.faults), x)
+            return
+        self.device.command(step.tensions)
+        f = clock()
+        stage_sum["command"] += f - e
+        self._publish(
+            TickState(
+                step=step,
+                lengths=sample.lengths,
+                mode=self.mode,
+                gain=gain,
+                faults=0,
+                seq=sample.seq,
+            )
+        )
+        stage_sum["record"] += clock() - f
+
+    def _read(self, t: float) -> DeviceSample | None:
+        """The read stage: the device's newest sample, or None (cables already at t_min) when
+        the link is lost, the sample is stale or the device faults (then the recovery)."""
+        device = self.device
         device.advance(self.period)  # simulated and replayed worlds move on one period
         sample = device.read()
         status = device.status
-        b = clock()
-        stage_sum["read"] += b - a
         faults = int(sample.faults) if sample is not None else 0
         if not status.link_ok:
             self.stats.link_lost = True
             self.stats.message = status.message or "device link lost"
             self._go_safe(t, faults)
-            return
+            return None
         if sample is None or (self.realtime and time.monotonic() - sample.t > self.stale_s):
             self.stats.stale += 1
             self._go_safe(t, faults)
-            return
+            return None
         if faults:
             name = f"device fault 0x{faults:x}"
             if name not in self.stats.faults:
@@ -378,23 +421,32 @@ class ServoLoop:
             if self.recovery.reason:
                 self.stats.gave_up = True
                 self.stats.message = f"gave up: {self.recovery.reason}"
-            return
+            return None
         self.recovery.healthy()
         self.stats.recoveries = self.recovery.recoveries
+        return sample
+
+    def _locate(self, t: float, sample: DeviceSample) -> Vec3 | None:
+        """The fingertip from the cable lengths (eq. 4), m; None (cables at t_min) when the
+        lengths meet at no point."""
         try:
-            p = forward_kinematics(scene.geometry, sample.lengths)
+            p = forward_kinematics(self.scene.geometry, sample.lengths)
         except UnreachableError:
             self.stats.stale += 1
-            self._go_safe(t, faults)
-            return
-        x = (float(p[0]), float(p[1]), float(p[2]))
+            self._go_safe(t, int(sample.faults))
+            return None
         if self.path is not None:
             self.set_target(self.path(t))
-        c = clock()
-        stage_sum["kinematics"] += c - b
+        return (float(p[0]), float(p[1]), float(p[2]))
+
+    def _desired(self, t: float, x: Vec3) -> tuple[Vec3, Vec3, float, Contact | None, str]:
+        """The compute stage before the map: the contact force at ``x`` (the proxy), the
+        position controller's guidance (position and combined modes) and the ramp-in. Returns
+        the desired force (N), the force to command (ramped, N), the ramp's gain, the deepest
+        contact and the touched object's name."""
         pending = self._pending_regions
         if pending is not None and (self.state is None or not self.state.step.in_contact):
-            scene.set_regions(pending)
+            self.scene.set_regions(pending)
             self._pending_regions = None
         if self.mode == "position":  # the mode is fixed: contacts are never rendered
             desired, deepest, name = (0.0, 0.0, 0.0), None, ""
@@ -411,54 +463,16 @@ class ServoLoop:
             )
         self._last_x = x
         gain = self._ramp(contact_force)  # only contact can slam a finger; guidance ramps in
-        scaled = (gain * desired[0], gain * desired[1], gain * desired[2])
-        d = clock()
-        stage_sum["contact"] += d - c
-        try:
-            lim = scene.limits
-            r, tensions, _, saturated, feasible = map_force_floats(
-                scene.geometry, *x, *scaled, lim.t_min, lim.t_max, scene.strategy
-            )
-        except SingularPoseError:
-            self._go_safe(t, faults, x)
-            return
-        lo, hi = scene.limits.t_min, scene.limits.t_max
-        t1, t2, t3 = (min(max(v, lo), hi) for v in tensions)
-        e = clock()
-        stage_sum["map"] += e - d
-        device.command((t1, t2, t3))
-        f = clock()
-        stage_sum["command"] += f - e
-        step = HapticStep(
-            t=t,
-            position=x,
-            proxy=x if deepest is None else deepest.proxy,
-            desired=desired,
-            rendered=(r[0], r[1], r[2]),
-            tensions=(t1, t2, t3),
-            feasible=feasible,
-            in_contact=deepest is not None,
-            depth=0.0 if deepest is None else deepest.depth,
-            object=name,
-            layer="" if deepest is None else deepest.layer,
-            saturated=saturated,
-        )
-        self._publish(
-            TickState(
-                step=step,
-                lengths=sample.lengths,
-                mode=self.mode,
-                gain=gain,
-                faults=faults,
-                seq=sample.seq,
-            )
-        )
-        stage_sum["record"] += clock() - f
+        commanded = (gain * desired[0], gain * desired[1], gain * desired[2])
+        return desired, commanded, gain, deepest, name
 
     def _publish(self, tick: TickState) -> None:
+        """The tick is done: the latest state, the recorder and every observer."""
         self.state = tick
         if self.recorder is not None:
             self.recorder.append(tick)
+        for observer in self.observers:
+            observer(tick)
 
     def _go_safe(self, t: float, faults: int, x: tuple[float, float, float] | None = None) -> None:
         """Cables to t_min now; the force ramps in again afterwards."""

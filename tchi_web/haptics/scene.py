@@ -13,6 +13,7 @@ cable tensions (always inside the limits) that a device would get.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -51,12 +52,17 @@ from tchi_web.haptics.render import DEFAULT_MATERIAL, Contact, Material, Region,
 
 __all__ = [
     "SCENES",
+    "TOUCH_RADIUS_M",
+    "ContactMetrics",
+    "ContactTotals",
     "HapticPipeline",
     "HapticStep",
     "Scene",
     "SceneError",
     "SceneObject",
+    "contact_totals",
     "load_scene",
+    "render_force",
 ]
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -190,39 +196,155 @@ class HapticPipeline:
     def map(
         self, t: float, x: Vec3, desired: Vec3, deepest: Contact | None, name: str
     ) -> HapticStep:
-        """The feasibility filter: `map_force` of ``desired`` with the scene's strategy (on
-        floats: `map_force_floats`)."""
-        limits = self.scene.limits
-        try:
-            rendered, tensions, _, saturated, feasible = map_force_floats(
-                self.scene.geometry, *x, *desired, limits.t_min, limits.t_max, self.scene.strategy
-            )
-        except SingularPoseError:  # on the base plane nothing can be rendered: keep cables taut
-            return HapticStep(
-                t=t,
-                position=x,
-                proxy=x,
-                desired=desired,
-                rendered=(0.0, 0.0, 0.0),
-                tensions=(limits.t_min, limits.t_min, limits.t_min),
-                feasible=False,
-                in_contact=deepest is not None,
-                saturated=(1, 2, 3),
-            )
+        """The feasibility filter of ``desired`` (`render_force`); on the base plane nothing
+        can be rendered, and the cables are kept taut at t_min."""
+        step = render_force(self.scene, t, x, desired, desired, deepest, name)
+        if step is not None:
+            return step
+        t_min = self.scene.limits.t_min
         return HapticStep(
             t=t,
             position=x,
-            proxy=x if deepest is None else deepest.proxy,
+            proxy=x,
             desired=desired,
-            rendered=rendered,
-            tensions=tensions,
-            feasible=feasible,
+            rendered=(0.0, 0.0, 0.0),
+            tensions=(t_min, t_min, t_min),
+            feasible=False,
             in_contact=deepest is not None,
-            depth=0.0 if deepest is None else deepest.depth,
-            object=name if deepest is not None else "",
-            layer="" if deepest is None else deepest.layer,
-            saturated=saturated,
+            saturated=(1, 2, 3),
         )
+
+
+def render_force(
+    scene: Scene,
+    t: float,
+    x: Vec3,
+    desired: Vec3,
+    commanded: Vec3,
+    deepest: Contact | None,
+    name: str,
+) -> HapticStep | None:
+    """The one feasibility filter of the pipeline and the servo loop: `map_force` (on floats,
+    `map_force_floats`, eqs. 9-20) of the force ``commanded`` (N; the servo loop's ramped
+    ``desired``) at the fingertip ``x`` (m) with the scene's limits and strategy, tensions
+    clamped to the limits; ``desired`` is the scene's force, as recorded. None on the base plane
+    y = 0, where no force can be rendered."""
+    lim = scene.limits
+    try:
+        r, tensions, _, saturated, feasible = map_force_floats(
+            scene.geometry, *x, *commanded, lim.t_min, lim.t_max, scene.strategy
+        )
+    except SingularPoseError:
+        return None
+    lo, hi = lim.t_min, lim.t_max
+    t1, t2, t3 = tensions
+    return HapticStep(
+        t=t,
+        position=x,
+        proxy=x if deepest is None else deepest.proxy,
+        desired=desired,
+        rendered=(r[0], r[1], r[2]),
+        tensions=(min(max(t1, lo), hi), min(max(t2, lo), hi), min(max(t3, lo), hi)),
+        feasible=feasible,
+        in_contact=deepest is not None,
+        depth=0.0 if deepest is None else deepest.depth,
+        object=name if deepest is not None else "",
+        layer="" if deepest is None else deepest.layer,
+        saturated=saturated,
+    )
+
+
+TOUCH_RADIUS_M = 0.015
+"""A site counts as touched while the finger is in contact within this distance of it, m."""
+
+
+@dataclass(frozen=True)
+class ContactTotals:
+    """What a finger did over a stretch of ticks (see `ContactMetrics`): path length (m), peak
+    and mean rendered force in contact (N), time in contact (s), and name -> time in contact
+    near each point touched (s)."""
+
+    path_m: float
+    peak_n: float
+    mean_force_n: float
+    contact_s: float
+    touched: dict[str, float]
+
+
+class ContactMetrics:
+    """What a finger did, accumulated tick by tick (SI units): path length (m), peak and
+    time-integrated rendered force in contact (N, N·s), time in contact (s), and time in
+    contact within ``radius_m`` of each of some points (the training's 12 sites), s.
+
+    The servo loop feeds one from every tick (`tchi_web.devices.servo.ServoLoop.observers`);
+    a training session without a loop feeds its own. `reset` starts again (a new trial).
+
+    Args:
+        points: (N, 3) m, the points whose dwell time is kept; names: their N names.
+        radius_m: a point counts as touched while the proxy is this close to it, m.
+    """
+
+    def __init__(self, points: np.ndarray, names: list[str], radius_m: float):
+        self.points = np.asarray(points, dtype=float).reshape(-1, 3)
+        self.names = list(names)
+        self.radius_m = float(radius_m)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start again from nothing."""
+        self.path_m = 0.0
+        self.peak_n = 0.0
+        self.impulse_ns = 0.0
+        self.contact_s = 0.0
+        self.touched = np.zeros(len(self.points))
+        self._last: tuple[float, Vec3] | None = None
+
+    def observe(self, t: float, step: HapticStep) -> None:
+        """One rendered tick at time ``t`` (s)."""
+        x = step.position
+        last = self._last
+        self._last = (t, x)
+        if last is None:
+            return
+        dt = t - last[0]
+        if dt <= 0.0:
+            return
+        x0 = last[1]
+        self.path_m += math.sqrt((x[0] - x0[0]) ** 2 + (x[1] - x0[1]) ** 2 + (x[2] - x0[2]) ** 2)
+        if step.in_contact:
+            r = step.rendered
+            f = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+            self.peak_n = max(self.peak_n, f)
+            self.impulse_ns += f * dt
+            self.contact_s += dt
+            if len(self.points):
+                gap = self.points - np.asarray(step.proxy)
+                self.touched[np.einsum("ij,ij->i", gap, gap) < self.radius_m**2] += dt
+
+    def totals(self) -> ContactTotals:
+        """What has been accumulated since the last `reset`."""
+        return contact_totals(
+            self.path_m, self.peak_n, self.impulse_ns, self.contact_s, self.names, self.touched
+        )
+
+
+def contact_totals(
+    path_m: float,
+    peak_n: float,
+    impulse_ns: float,
+    contact_s: float,
+    names: list[str],
+    touched: np.ndarray,
+) -> ContactTotals:
+    """`ContactTotals` from accumulated sums (those of `ContactMetrics`, or a servo process's
+    published copy of them)."""
+    return ContactTotals(
+        path_m=float(path_m),
+        peak_n=float(peak_n),
+        mean_force_n=float(impulse_ns / contact_s) if contact_s > 0 else 0.0,
+        contact_s=float(contact_s),
+        touched={n: round(float(v), 4) for n, v in zip(names, touched, strict=False) if v > 0},
+    )
 
 
 # ----------------------------------------------------------------------------- loading

@@ -9,14 +9,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from tchi_web.haptics.scene import TOUCH_RADIUS_M
+
 __all__ = ["KINDS", "MIN_SCORED_TRIALS", "TOUCH_RADIUS_M", "Kind", "SessionResult", "TrialResult"]
 
 Kind = Literal["practice", "test", "demo"]
 KINDS: tuple[Kind, ...] = ("practice", "test", "demo")
 MIN_SCORED_TRIALS = 10
 """A session ended with fewer answers than this gets no Weber fraction (too few to say)."""
-TOUCH_RADIUS_M = 0.015
-"""A site counts as touched while the finger is in contact within this distance of it, m."""
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -23,7 +23,13 @@ import numpy as np
 
 from tchi_web.core import ParameterError
 from tchi_web.haptics.render import Region
-from tchi_web.haptics.scene import HapticPipeline, HapticStep, Scene
+from tchi_web.haptics.scene import (
+    ContactMetrics,
+    ContactTotals,
+    HapticPipeline,
+    HapticStep,
+    Scene,
+)
 from tchi_web.training.adaptive import (
     CEILING,
     FLOOR,
@@ -106,44 +112,6 @@ class Feedback:
         )
 
 
-class _Tracker:
-    """Follows the fingertip through one trial: path, forces in contact, sites touched."""
-
-    def __init__(self, sites: dict[str, np.ndarray]):
-        self.names = list(sites)
-        self.points = np.array([sites[n] for n in self.names])
-        self.path = 0.0
-        self.peak = 0.0
-        self.force_sum = 0.0
-        self.contact_s = 0.0
-        self.touched = np.zeros(len(self.names))
-        self._last: tuple[float, np.ndarray] | None = None
-
-    def observe(self, t: float, step: HapticStep) -> None:
-        x = np.asarray(step.position, dtype=float)
-        if self._last is None:
-            self._last = (t, x)
-            return
-        t0, x0 = self._last
-        dt = t - t0
-        if dt <= 0.0:
-            return
-        self.path += float(np.linalg.norm(x - x0))
-        self._last = (t, x)
-        if step.in_contact:
-            f = math.sqrt(sum(c * c for c in step.rendered))
-            self.peak = max(self.peak, f)
-            self.force_sum += f * dt
-            self.contact_s += dt
-            near = np.linalg.norm(self.points - np.asarray(step.proxy), axis=1) < TOUCH_RADIUS_M
-            self.touched[near] += dt
-
-    def touched_s(self) -> dict[str, float]:
-        return {
-            n: round(float(s), 4) for n, s in zip(self.names, self.touched, strict=True) if s > 0
-        }
-
-
 class TrainingSession:
     """One student's session on a scene with the back.
 
@@ -199,7 +167,7 @@ class TrainingSession:
             self.method, self.procedure = "demo", None
         self.results: list[TrialResult] = []
         self.trial: Trial | None = None
-        self._tracker: _Tracker | None = None
+        self._tracker: ContactMetrics | None = None
         self.store = store
         self.session_id = (
             store.start_session(self.student, kind, self.method) if store is not None else None
@@ -237,7 +205,9 @@ class TrainingSession:
             difference=float(difference),
             started=time.time(),
         )
-        self._tracker = _Tracker(self.sites)
+        self._tracker = ContactMetrics(
+            np.array(list(self.sites.values())), list(self.sites), TOUCH_RADIUS_M
+        )
         return self.trial
 
     def observe(self, t: float, step: HapticStep) -> None:
@@ -245,8 +215,10 @@ class TrainingSession:
         if self._tracker is not None:
             self._tracker.observe(t, step)
 
-    def answer(self, site: str, elapsed_s: float) -> Feedback:
-        """The student names ``site`` after ``elapsed_s`` seconds; stored at once."""
+    def answer(self, site: str, elapsed_s: float, metrics: ContactTotals | None = None) -> Feedback:
+        """The student names ``site`` after ``elapsed_s`` seconds; stored at once. What the
+        finger did is ``metrics`` when given (the servo loop's, from every tick of the trial),
+        else what `observe` followed."""
         trial, tracker = self.trial, self._tracker
         if trial is None or tracker is None:
             raise ParameterError("no trial is running: call next_trial first")
@@ -255,6 +227,7 @@ class TrainingSession:
         if not (math.isfinite(elapsed_s) and elapsed_s >= 0):
             raise ParameterError(f"elapsed_s must be >= 0 s, got {elapsed_s}")
         correct = site == trial.site
+        did = metrics if metrics is not None else tracker.totals()
         result = TrialResult(
             number=trial.number,
             site=trial.site,
@@ -263,10 +236,10 @@ class TrainingSession:
             answer=site,
             correct=correct,
             time_s=float(elapsed_s),
-            path_m=tracker.path,
-            peak_force_n=tracker.peak,
-            mean_force_n=tracker.force_sum / tracker.contact_s if tracker.contact_s > 0 else 0.0,
-            touched=tracker.touched_s(),
+            path_m=did.path_m,
+            peak_force_n=did.peak_n,
+            mean_force_n=did.mean_force_n,
+            touched=did.touched,
         )
         self.results.append(result)
         if self.procedure is not None:
