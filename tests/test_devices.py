@@ -745,8 +745,8 @@ def test_the_cli_maps_only_its_own_errors_to_exit_2(monkeypatch):
     def bug(args):
         raise ValueError("a bug, not bad input")
 
-    parser = cli.build_parser()
-    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    parser = cli.build_parser("solve")
+    monkeypatch.setattr(cli, "build_parser", lambda command=None: parser)
     parser._subparsers._group_actions[0].choices["solve"].set_defaults(run=bug)
     with pytest.raises(ValueError, match="a bug"):
         cli.main(["solve", "--lengths", "0.4", "0.6", "1.0"])

@@ -21,6 +21,7 @@ import csv
 import json
 import os
 import struct
+import tempfile
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -48,6 +49,7 @@ __all__ = [
     "RecordingError",
     "TickState",
     "add_note",
+    "check_output",
     "notes_path",
     "read_notes",
     "read_recording",
@@ -177,6 +179,20 @@ def _header(objects: Sequence[str], meta: dict | None) -> dict:
     }
 
 
+def check_output(out: str | Path) -> None:
+    """Check an output's name before anything is written: ``.tchi`` or ``.csv``, in a folder
+    that exists.
+
+    Raises:
+        RecordingError: naming the value.
+    """
+    out = Path(out)
+    if out.suffix not in (".tchi", ".csv"):
+        raise RecordingError(f"{out}: the output must end in .tchi (a recording) or .csv")
+    if not out.resolve().parent.is_dir():
+        raise RecordingError(f"{out}: its folder {out.resolve().parent} does not exist")
+
+
 class Recorder:
     """Appends ticks to ``path``; handed to the kernel every ``flush_s`` seconds.
 
@@ -208,6 +224,7 @@ class Recorder:
         self.flush_s = flush_s
         self.last_flush = time.monotonic()
         self.rows = 0
+        self.csv: Path | None = None  # written from the rows by `close` (`for_output`)
 
     def append(self, tick: TickState) -> None:
         """Buffer one tick; hand the buffer to the kernel when ``flush_s`` has passed."""
@@ -226,6 +243,35 @@ class Recorder:
     def close(self) -> None:
         self.flush()
         os.close(self.fd)
+        if self.csv is not None:  # the output was a CSV: write it, drop the temporary file
+            read_recording(self.path).to_csv(self.csv)
+            os.unlink(self.path)
+
+    def discard(self) -> None:
+        """Stop and remove what was written (a run that failed leaves no output behind)."""
+        self.flush()
+        os.close(self.fd)
+        os.unlink(self.path)
+
+    @classmethod
+    def for_output(cls, out: str | Path, *, objects: Sequence[str], meta: dict | None) -> Recorder:
+        """A recorder for a command's ``--out``: a ``.tchi`` is recorded as it is; a ``.csv`` is
+        recorded to a temporary ``.tchi`` beside it, which `close` writes as CSV
+        (`CSV_COLUMNS`) and removes.
+
+        Raises:
+            RecordingError: ``out`` is neither, or cannot be written.
+        """
+        out = Path(out)
+        check_output(out)
+        if out.suffix == ".tchi":
+            return cls(out, objects=objects, meta=meta)
+        folder = out.resolve().parent
+        fd, temporary = tempfile.mkstemp(suffix=".tchi", prefix=f".{out.name}.", dir=folder)
+        os.close(fd)
+        recorder = cls(temporary, objects=objects, meta=meta)
+        recorder.csv = out
+        return recorder
 
 
 @dataclass

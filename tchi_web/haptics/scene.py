@@ -13,6 +13,7 @@ cable tensions (always inside the limits) that a device would get.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, fields
@@ -63,6 +64,7 @@ __all__ = [
     "contact_totals",
     "load_scene",
     "render_force",
+    "scene_report",
 ]
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -345,6 +347,56 @@ def contact_totals(
         contact_s=float(contact_s),
         touched={n: round(float(v), 4) for n, v in zip(names, touched, strict=False) if v > 0},
     )
+
+
+def scene_report(scene: Scene, force_n: float = 2.0) -> dict[str, Any]:
+    """A scene summarised, as ``tchi-web inspect --json`` prints it: device, limits, strategy,
+    each object (triangles touched and drawn, the share of its vertices where a push of
+    ``force_n`` N along the normal is renderable, its mesh report), landmarks, candidate sites,
+    regions and the start (SI units)."""
+    feasibility = scene.contact_feasibility(force_n)
+    objects = []
+    for obj in scene.objects:
+        index = obj.mesh_index
+        entry: dict = {
+            "name": obj.name,
+            "type": obj.type,
+            "touched_triangles": 0 if index is None else len(index.faces),
+            "drawn_triangles": obj.triangles(),
+        }
+        if obj.name in feasibility:
+            entry["contact_feasible_share"] = float(feasibility[obj.name].mean())
+        report = getattr(obj, "report", None)
+        if report is not None:
+            entry["mesh"] = {**dataclasses.asdict(report), "summary": report.describe()}
+        objects.append(entry)
+    landmarks = {}
+    sites = {}
+    if scene.anatomy is not None:
+        landmarks = {
+            k: {"bone": v["bone"], "skin": v["skin"], "normal": v["normal"]}
+            for k, v in scene.anatomy.landmarks.items()
+        }
+        sites = {
+            k: {"skin": v["skin"], "normal": v["normal"]} for k, v in scene.anatomy.sites.items()
+        }
+    return {
+        "scene": str(scene.path),
+        "title": scene.title,
+        "geometry": {"lx": scene.geometry.lx, "lz": scene.geometry.lz},
+        "limits": {"t_min": scene.limits.t_min, "t_max": scene.limits.t_max},
+        "strategy": scene.strategy,
+        "objects": objects,
+        "triangles": scene.triangles,
+        "landmarks": landmarks,
+        "sites": sites,
+        "regions": [
+            {"name": r.name, "centre": list(r.centre), "radius": r.radius, "factor": r.factor}
+            for r in scene.regions
+        ],
+        "start": scene.start.tolist(),
+        "contact_force_n": force_n,
+    }
 
 
 # ----------------------------------------------------------------------------- loading

@@ -1,0 +1,97 @@
+"""What the commands share: the one-line usage error, the argument parser that raises it, the
+arguments several commands take, and how a server is started and stopped."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+from typing import Any, NoReturn
+
+from tchi_web.core import TchiError
+from tchi_web.devices.recording import MODES
+
+
+class UsageError(TchiError):
+    """Bad command-line input: reported as one line on stderr, exit status 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line, not argparse's usage block
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"not a finite number: {text!r}")
+    return value
+
+
+def scene_argument(p: argparse.ArgumentParser, what: str = "") -> None:
+    p.add_argument(
+        "--scene",
+        default=None,
+        help=f"scene file {what + ' ' if what else ''}(default: the bundled back, back.toml; "
+        "a bundled scene's name alone also works)",
+    )
+
+
+def mode_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--mode", choices=MODES, default="force", help="servo control mode (default force)"
+    )
+
+
+def recording_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--recordings",
+        default=None,
+        help="folder of the session recordings (default: recordings in the data folder, "
+        "$TCHI_WEB_DATA or ~/.local/share/tchi-web)",
+    )
+    p.add_argument(
+        "--no-record",
+        action="store_true",
+        help="do not record the session from the start (the instructor can start it)",
+    )
+
+
+def server_arguments(p: argparse.ArgumentParser, port: int = 8080, *, mode: bool = True) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=port, help=f"port (default {port})")
+    p.add_argument(
+        "--instructor-token",
+        default=None,
+        help="token that unlocks the instructor role (default: random, printed)",
+    )
+    if mode:
+        mode_argument(p)
+
+
+def listening(command: str, args: argparse.Namespace, make: Callable[[], Any]) -> tuple:
+    """The server ``make`` builds on ``args.host``/``args.port``, and an event set by SIGTERM
+    or SIGINT; a bad port or an address in use is one line (exit 2)."""
+    import signal
+    import threading
+
+    if not 0 < args.port < 65536:
+        raise UsageError(f"tchi-web {command}: --port must be 1-65535, got {args.port}")
+    try:
+        server = make()
+    except OSError as exc:
+        where = f"{args.host}:{args.port}"
+        raise UsageError(f"tchi-web {command}: cannot serve on {where} ({exc})") from None
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    return server, done
+
+
+def scene_path(value: str | None):
+    from tchi_web.haptics.scene import SCENES
+
+    return SCENES / "back.toml" if value is None else value

@@ -1,0 +1,97 @@
+"""Render contact forces and map them into the tension limits along a trajectory CSV (header
+t,x,y,z in s and m), or along the scripted palpation session of a scene with the back, as fast
+as possible; write the rows a recording holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+from collections.abc import Iterator
+from typing import Any
+
+from tchi_web.cli.common import (
+    UsageError,
+    number,
+)
+from tchi_web.core import (
+    TchiError,
+    inverse_kinematics,
+)
+
+
+def _samples(args: argparse.Namespace, scene) -> Iterator[tuple[str, float, Any]]:
+    """(where, t, position) of each step: the trajectory file's rows, or the palpation."""
+    from tchi_web.haptics.trajectory import palpation_trajectory, read_trajectory
+
+    if args.trajectory is not None:
+        for line, t, position in read_trajectory(args.trajectory):
+            yield f"{args.trajectory}: line {line}", t, position
+        return
+    if scene.anatomy is None:
+        raise UsageError(
+            f"tchi-web simulate: {args.scene} has no back to palpate: give --trajectory"
+        )
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError(f"tchi-web simulate: --duration must be > 0 s, got {args.duration:g}")
+    if not (math.isfinite(args.rate) and 10 <= args.rate <= 10_000):
+        raise UsageError(f"tchi-web simulate: --rate must be 10..10000 Hz, got {args.rate:g}")
+    _, points = palpation_trajectory(scene.anatomy, rate_hz=args.rate)
+    for k in range(round(args.duration * args.rate)):  # the closed path, again and again
+        yield f"t = {k / args.rate:.3f} s", k / args.rate, points[k % len(points)]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scene", required=True, help="scene file (.toml)")
+    p.add_argument(
+        "--trajectory",
+        default=None,
+        help="input CSV with header t,x,y,z (default: the scripted palpation session, repeated)",
+    )
+    p.add_argument(
+        "--duration",
+        type=number,
+        default=30.0,
+        help="without --trajectory: seconds of palpation (default 30)",
+    )
+    p.add_argument(
+        "--rate", type=number, default=1000.0, help="without --trajectory: rows per s (1000)"
+    )
+    p.add_argument(
+        "--out", required=True, help="output: .csv, or .tchi (a recording, as `run` writes)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from tchi_web.devices.recording import Recorder, TickState, check_output, scene_meta
+    from tchi_web.haptics.scene import HapticPipeline, load_scene
+    from tchi_web.haptics.trajectory import TrajectoryError
+
+    check_output(args.out)
+    scene = load_scene(args.scene)
+    meta = scene_meta(scene, device="simulate", trajectory=str(args.trajectory or "palpate"))
+    samples = _samples(args, scene)
+    first = next(samples, None)
+    if first is None:
+        raise UsageError(f"tchi-web simulate: {args.trajectory} has no rows")
+    pipeline = HapticPipeline(scene)
+    pipeline.reset(first[2])
+    recorder = Recorder.for_output(args.out, objects=[o.name for o in scene.objects], meta=meta)
+    steps = contact = 0
+    try:
+        for k, (where, t, position) in enumerate(itertools.chain([first], samples), start=1):
+            try:
+                step = pipeline.step(t, position)
+            except TchiError as exc:
+                raise TrajectoryError(f"{where}: {exc}") from None
+            L = inverse_kinematics(scene.geometry, step.position).tolist()
+            recorder.append(TickState(step=step, lengths=(L[0], L[1], L[2]), seq=k))
+            steps += 1
+            contact += step.in_contact
+    except BaseException:  # a bad row or ^C: no half-written output is left behind
+        recorder.discard()
+        raise
+    recorder.close()
+    print(f"{steps} steps -> {args.out} ({contact} in contact)")
+    return 0
