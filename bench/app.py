@@ -25,7 +25,6 @@ import argparse
 import asyncio
 import multiprocessing
 import shutil
-import socket
 import sys
 import time
 from pathlib import Path
@@ -40,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from conftest import CHROMIUM_FLAGS
 
 from tchi_web.app.server import TchiApp
+from tchi_web.app.viewer import free_port
 from tchi_web.haptics.scene import SCENES
 
 _ZSTD = zstandard.ZstdDecompressor()
@@ -48,9 +48,7 @@ _ZSTD = zstandard.ZstdDecompressor()
 def start_app() -> tuple[TchiApp, int]:
     """The app as ``tchi-web serve`` runs it (the back, the simulated student palpating), on a
     free port of 127.0.0.1, started and given 2 s to settle: (app, port)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     app = TchiApp(
         SCENES / "back.toml", device="sim?script=palpate", port=port, instructor_token="bench"
     )

@@ -1,5 +1,11 @@
-"""Shared helpers: run the real ``tchi-web`` command in a subprocess; Debian's chromium's flags
-(also used by ``bench/app.py``)."""
+"""Shared fixtures: the real ``tchi-web`` command in a subprocess, the bundled back, apps on free
+ports, one headless Debian chromium (its flags also used by ``bench/app.py``), a real
+PostgreSQL server; and the test tiers.
+
+Tiers (markers, set here from the fixtures a test uses, or on the test): ``browser`` (drives
+chromium), ``postgres`` (starts PostgreSQL), ``slow`` (builds or installs packages). The quick
+tier for day-to-day work is ``pytest -m "not browser"``; plain ``pytest`` runs every test.
+"""
 
 import json
 import os
@@ -78,18 +84,53 @@ def browser():
         b.close()
 
 
+def pytest_collection_modifyitems(items):
+    """Mark each test with the tiers of the fixtures it uses."""
+    for item in items:
+        used = set(getattr(item, "fixturenames", ()))
+        if "browser" in used:
+            item.add_marker(pytest.mark.browser)
+        if "postgres_url" in used:
+            item.add_marker(pytest.mark.postgres)
+
+
+@pytest.fixture(scope="module")
+def back_scene():
+    """The bundled back scene, loaded once per module (tests that change it restore it)."""
+    from tchi_web.haptics import SCENES, load_scene
+
+    return load_scene(SCENES / "back.toml")
+
+
 @pytest.fixture(scope="module")
 def back_app():
     """The app on the bundled back with the simulated fingertip at rest (one per module)."""
-    from webpage import TOKEN, free_port
+    from webpage import app_on
 
-    from tchi_web.app.server import TchiApp
-    from tchi_web.haptics.scene import SCENES
-
-    app = TchiApp(SCENES / "back.toml", device="sim", port=free_port(), instructor_token=TOKEN)
+    app = app_on("back.toml", device="sim")
     app.start()
     yield app
     app.stop()
+
+
+@pytest.fixture
+def make_app():
+    """``make_app(scene, start=True, **options)``: an app (`webpage.app_on`), started unless
+    told not to, and stopped after the test."""
+    from webpage import app_on
+
+    apps = []
+
+    def make(scene, *, start: bool = True, **options):
+        app = app_on(scene, **options)
+        apps.append(app)
+        if start:
+            app.start()
+        return app
+
+    yield make
+    for app in apps:
+        app.stop()
 
 
 @pytest.fixture(autouse=True)
@@ -109,9 +150,9 @@ def postgres_url():
     """A real PostgreSQL server (Debian's package): initdb and pg_ctl in a temporary folder,
     on 127.0.0.1 and a free port, stopped after the run. Its URL, database ``tchi``."""
     import glob
-    import os
-    import socket
     import tempfile
+
+    from webpage import free_port
 
     bins = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
     if not bins:
@@ -123,9 +164,7 @@ def postgres_url():
     if os.geteuid() == 0:  # PostgreSQL refuses to run as root: run it as Debian's postgres user
         shutil.chown(folder, "postgres")
         as_user = ["runuser", "-u", "postgres", "--"]
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
 
     def run(*args: str) -> None:
         subprocess.run([*as_user, *args], check=True, capture_output=True, timeout=120)

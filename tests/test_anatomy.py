@@ -4,13 +4,14 @@ import numpy as np
 import pytest
 
 from tchi_web import Geometry, TensionLimits, feasible_forces
-from tchi_web.haptics.anatomy import LEVELS, generate_back, load_back
+from tchi_web.haptics.anatomy import LEVELS, generate_back
 from tchi_web.haptics.mesh import MeshIndex
 
 
 @pytest.fixture(scope="module")
-def back():
-    return load_back()
+def back(back_scene):
+    """The bundled back's anatomy (the shared scene's)."""
+    return back_scene.anatomy
 
 
 def test_triangle_count_and_levels(back):

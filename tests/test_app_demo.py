@@ -1,15 +1,14 @@
 """The instructor demos of the paper's examples in the browser (a server of their own)."""
 
 import pytest
-from webpage import SHOTS, TOKEN, free_port, node_position, open_page, unlock, wait_for
+from webpage import SHOTS, app_on, node_position, open_page, unlock, wait_for
 
-from tchi_web.app.server import TchiApp
 from tchi_web.haptics.scene import SCENES
 
 
 @pytest.fixture(scope="module")
 def example_2():
-    app = TchiApp(SCENES / "paper_example_2.toml", port=free_port(), instructor_token=TOKEN)
+    app = app_on("paper_example_2.toml")
     app.start()
     yield app
     app.stop()

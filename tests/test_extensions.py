@@ -15,7 +15,7 @@ import threading
 import numpy as np
 import pytest
 from conftest import ROOT
-from webpage import TOKEN, free_port, open_page, wait_for
+from webpage import open_page, wait_for
 
 from tchi_web.devices import (
     DeviceEmulator,
@@ -111,27 +111,17 @@ def test_a_registered_object_type_loads_and_renders(examples, tmp_path):
         load_scene(bad)
 
 
-def test_a_panel_and_an_object_type_in_the_browser(examples, tmp_path, browser):
+def test_a_panel_and_an_object_type_in_the_browser(examples, tmp_path, browser, make_app):
     from tchi_web.app.panels import DEFAULT_PANELS
-    from tchi_web.app.server import TchiApp
 
     height = examples["a panel showing the fingertip's height over the base"].HeightPanel
-    app = TchiApp(
-        ball_scene(tmp_path),
-        port=free_port(),
-        instructor_token=TOKEN,
-        panels=(*DEFAULT_PANELS, height),
-    )
-    app.start()
-    try:
-        page = open_page(browser, app.url)
-        names = page.evaluate("() => Object.keys(window.__viserSceneTree.getState())")
-        assert "/scene/ball" in names
-        shown = page.get_by_text(re.compile(r"Fingertip height y = 0\.\d{3} m"))
-        shown.wait_for(timeout=30000)
-        y = float(shown.inner_text().split("=")[1].removesuffix(" m"))
-        assert y == pytest.approx(app.station.loop.state.step.position[1], abs=0.002)
-        page.close()
-        wait_for(lambda: not app.panels, what="the departed page's panels dropped")
-    finally:
-        app.stop()
+    app = make_app(ball_scene(tmp_path), panels=(*DEFAULT_PANELS, height))
+    page = open_page(browser, app.url)
+    names = page.evaluate("() => Object.keys(window.__viserSceneTree.getState())")
+    assert "/scene/ball" in names
+    shown = page.get_by_text(re.compile(r"Fingertip height y = 0\.\d{3} m"))
+    shown.wait_for(timeout=30000)
+    y = float(shown.inner_text().split("=")[1].removesuffix(" m"))
+    assert y == pytest.approx(app.station.loop.state.step.position[1], abs=0.002)
+    page.close()
+    wait_for(lambda: not app.panels, what="the departed page's panels dropped")

@@ -254,10 +254,8 @@ def test_stl_ply_and_obj_of_one_shape_render_alike(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def skin():
-    from tchi_web.haptics.scene import SCENES, load_scene
-
-    renderer = load_scene(SCENES / "back.toml").objects[0].renderer
+def skin(back_scene):
+    renderer = back_scene.objects[0].renderer
     index = renderer.index
     mesh = trimesh.Trimesh(index.vertices, index.faces, process=False)
     # paths start 30 mm or more inside the patch's open border: a finger pushed off the border

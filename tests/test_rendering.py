@@ -14,11 +14,6 @@ from tchi_web.haptics.render import Corner, Friction, PlaneWall, ProxyMesh, Ramp
 from tchi_web.haptics.scene import SCENES, HapticPipeline, load_scene
 
 
-@pytest.fixture(scope="module")
-def back_scene():
-    return load_scene(SCENES / "back.toml")
-
-
 def skin_point_between(index: MeshIndex, a, b, normal):
     """The skin point above the midpoint of two skin points (a ray along -normal)."""
     mid = (np.asarray(a) + np.asarray(b)) / 2

@@ -24,8 +24,9 @@ from tchi_web.training.student import correct_probability, noise_for_weber
 
 
 @pytest.fixture(scope="module")
-def scene():
-    return load_scene("back.toml")
+def scene(back_scene):
+    """The shared back scene (conftest), under this module's name for it."""
+    return back_scene
 
 
 def run_observer(procedure, threshold, seed):

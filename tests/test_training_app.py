@@ -4,27 +4,18 @@
 import numpy as np
 import pytest
 import sqlalchemy as sa
-from webpage import SHOTS, TOKEN, free_port, input_for, open_page, unlock, wait_for
+from webpage import SHOTS, app_on, free_port, input_for, open_page, unlock, wait_for
 
-from tchi_web.app.server import TchiApp
 from tchi_web.app.training import TRAINING_PANELS, TRUTH_GREEN, WRONG_RED
 from tchi_web.devices.recording import read_notes, read_recording
 from tchi_web.devices.review import find_events
-from tchi_web.haptics.scene import SCENES
 from tchi_web.training import open_store
 
 
 @pytest.fixture(scope="module")
 def trainer_app(tmp_path_factory):
     url = f"sqlite:///{tmp_path_factory.mktemp('store') / 'training.db'}"
-    app = TchiApp(
-        SCENES / "back.toml",
-        device="sim",
-        port=free_port(),
-        instructor_token=TOKEN,
-        store=open_store(url),
-        panels=TRAINING_PANELS,
-    )
+    app = app_on("back.toml", device="sim", store=open_store(url), panels=TRAINING_PANELS)
     app.start()
     yield app
     app.stop()

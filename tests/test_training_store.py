@@ -10,7 +10,6 @@ import pytest
 import sqlalchemy as sa
 from conftest import ROOT
 
-from tchi_web.haptics.scene import load_scene
 from tchi_web.training import SimulatedStudent, TrainingSession, open_store
 from tchi_web.training.store import SCHEMA_VERSION, StoreError, default_url
 
@@ -32,8 +31,9 @@ def url(request, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def scene():
-    return load_scene("back.toml")
+def scene(back_scene):
+    """The shared back scene (conftest), under this module's name for it."""
+    return back_scene
 
 
 def test_a_course_round_trips(url, scene):

@@ -8,9 +8,8 @@ paper examples' Device view); points of the scene are projected with that camera
 
 import numpy as np
 import pytest
-from webpage import SHOTS, TOKEN, free_port, open_page, settled_screenshot, wait_for
+from webpage import SHOTS, open_page, settled_screenshot, wait_for
 
-from tchi_web.app.server import TchiApp
 from tchi_web.app.view import (
     CABLE_PX,
     MAGENTA,
@@ -18,7 +17,6 @@ from tchi_web.app.view import (
     CameraPose,
     camera_pose,
 )
-from tchi_web.haptics.scene import SCENES
 
 W, H = 1280, 800
 CANVAS = W - PANEL_PX  # the part of the canvas the GUI panel does not cover
@@ -57,9 +55,9 @@ def screenshot(page, name: str) -> np.ndarray:
 
 
 @pytest.mark.parametrize("k", [1, 2, 3])
-def test_each_paper_example_opens_on_the_device_view(k):
+def test_each_paper_example_opens_on_the_device_view(k, make_app):
     """Opens in the Device view: the whole base triangle inside the visible canvas."""
-    app = TchiApp(SCENES / f"paper_example_{k}.toml", port=free_port(), instructor_token=TOKEN)
+    app = make_app(f"paper_example_{k}.toml", start=False)
     pose = camera_pose(
         app.view.default_view, app.station.scene, np.asarray(app.station.scene.start)
     )
@@ -71,26 +69,21 @@ def test_each_paper_example_opens_on_the_device_view(k):
         np.diff([project(b, pose) for b in app.station.scene.geometry.base_points], axis=0), axis=1
     )
     assert edges.min() > 150  # px: seen with depth, not end-on
-    app.server.stop()
 
 
-def test_the_base_is_drawn_where_the_device_view_puts_it(browser):
-    app = TchiApp(SCENES / "paper_example_2.toml", port=free_port(), instructor_token=TOKEN)
-    app.start()
-    try:
-        pose = camera_pose("Device", app.station.scene, np.asarray(app.station.scene.start))
-        page = open_page(browser, app.url, sharp=True)
-        image = screenshot(page, "default_paper_example_2.png")
-        base = app.station.scene.geometry.base_points
-        for a, b in ((0, 1), (1, 2), (2, 0)):
-            mid = project((base[a] + base[b]) / 2, pose)
-            blue = image[..., 2] - image[..., 0]
-            ys, xs = np.mgrid[0:H, 0:W]
-            disc = (xs - mid[0]) ** 2 + (ys - mid[1]) ** 2 <= 8**2
-            assert np.sum(disc & (blue > 40)) >= 20, f"edge B{a + 1}B{b + 1}"
-        page.close()
-    finally:
-        app.stop()
+def test_the_base_is_drawn_where_the_device_view_puts_it(browser, make_app):
+    app = make_app("paper_example_2.toml")
+    pose = camera_pose("Device", app.station.scene, np.asarray(app.station.scene.start))
+    page = open_page(browser, app.url, sharp=True)
+    image = screenshot(page, "default_paper_example_2.png")
+    base = app.station.scene.geometry.base_points
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        mid = project((base[a] + base[b]) / 2, pose)
+        blue = image[..., 2] - image[..., 0]
+        ys, xs = np.mgrid[0:H, 0:W]
+        disc = (xs - mid[0]) ** 2 + (ys - mid[1]) ** 2 <= 8**2
+        assert np.sum(disc & (blue > 40)) >= 20, f"edge B{a + 1}B{b + 1}"
+    page.close()
 
 
 def test_the_back_at_its_default_view(browser, back_app):

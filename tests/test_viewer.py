@@ -448,16 +448,8 @@ def test_the_html_export_replays_in_chromium_from_a_file(browser, tmp_path, cli,
         page.close()
 
 
-def test_the_app_records_its_session_and_opens_it_in_the_viewer(data_dir):
-    from tchi_web.app.server import TchiApp
-    from tchi_web.haptics.scene import SCENES
-
-    app = TchiApp(SCENES / "wall.toml", device="sim", port=free_port(), instructor_token=TOKEN)
-    app.start()
-    try:
-        _records_and_opens(app, data_dir)
-    finally:
-        app.stop()
+def test_the_app_records_its_session_and_opens_it_in_the_viewer(data_dir, make_app):
+    _records_and_opens(make_app("wall.toml", device="sim"), data_dir)
 
 
 def _records_and_opens(app, data_dir):

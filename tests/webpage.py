@@ -6,11 +6,12 @@ frames are paced by a timer), one that no test reads pixels of at `DRAFT_DPR`, a
 cannot slow the next tests down.
 """
 
-import socket
 import time
 
 import numpy as np
 from conftest import ROOT
+
+from tchi_web.app.viewer import free_port
 
 SHOTS = ROOT / "out" / "screenshots"
 TOKEN = "test-token"
@@ -49,10 +50,18 @@ _PACED_FRAMES = """
 """.replace("FRAME_RATE_HZ", str(FRAME_RATE_HZ))
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+__all__ = ["SHOTS", "TOKEN", "app_on", "free_port", "open_page", "wait_for"]
+
+
+def app_on(scene, **options):
+    """A `TchiApp` (not started) on ``scene`` (a bundled scene's name or a path), on a free
+    port of 127.0.0.1 and the tests' instructor token: the one way the tests build an app."""
+    from tchi_web.app.server import TchiApp
+    from tchi_web.haptics import SCENES
+
+    options.setdefault("port", free_port())
+    options.setdefault("instructor_token", TOKEN)
+    return TchiApp(SCENES / scene if isinstance(scene, str) else scene, **options)
 
 
 def wait_for(predicate, timeout=20.0, what="condition"):

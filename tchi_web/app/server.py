@@ -138,7 +138,8 @@ class TchiApp:
         """Cables to t_min (the loop's last command), then stop serving."""
         self._stop.set()
         self.station.stop()
-        self._publisher.join(2.0)
+        if self._publisher.is_alive():  # an app stopped before it started has none
+            self._publisher.join(2.0)
         self._workers.shutdown(wait=True, cancel_futures=True)
         if self.viewer is not None:
             self.viewer.stop()

@@ -18,10 +18,8 @@
 #include <math.h>
 #include <stdint.h>
 
-#define ON_FACE_M 1e-9  /* a point this close below a face's plane is on it (m) */
-#define PLANE_M 1e-9    /* a goal this close to a face's plane is held by that face (m) */
-#define BARY_TOL 1e-9   /* barycentric slack of "inside the triangle" (dimensionless) */
-#define GRID_PAD_M 1e-8 /* cells and faces' boxes are widened this much against rounding (m) */
+/* The tolerances (ON_FACE_M, PLANE_M, BARY_TOL, GRID_PAD_M) are tchi_web.haptics.mesh's,
+ * given to the kernel when it is built: one definition, in Python, with its reasons. */
 #define MAX_MET 1024
 #define MAX_PATCH 256 /* faces a settling proxy looks at */    /* faces remembered in one tick */
 #define N_VIEWS 10
@@ -45,6 +43,10 @@ typedef struct {
     double cell;
     int64_t dims[3];
     int max_steps;
+    double on_face; /* ON_FACE_M: a point this close below a face's plane is on it (m) */
+    double plane;   /* PLANE_M: a goal this close to a face's plane is held by that face (m) */
+    double bary;    /* BARY_TOL: barycentric slack of "inside the triangle" (dimensionless) */
+    double pad;     /* GRID_PAD_M: cells and faces' boxes are widened this much (m) */
 } Kernel;
 
 typedef struct {
@@ -86,7 +88,7 @@ static inline void bary(const Kernel *k, int64_t face, V3 q, double w[3]) {
 static inline int contains(const Kernel *k, int64_t face, V3 q) {
     double w[3];
     bary(k, face, q, w);
-    return w[1] >= -BARY_TOL && w[2] >= -BARY_TOL && w[1] + w[2] <= 1.0 + BARY_TOL;
+    return w[1] >= -k->bary && w[2] >= -k->bary && w[1] + w[2] <= 1.0 + k->bary;
 }
 static inline int in_list(const int64_t *list, int n, int64_t x) {
     for (int i = 0; i < n; i++)
@@ -154,10 +156,10 @@ static int first_hit(const Kernel *k, V3 a, V3 b, const int64_t *skip, int n_ski
         for (int64_t j = c0[1]; j <= c1[1]; j++)
             for (int64_t m = c0[2]; m <= c1[2]; m++) {
                 if (multi) {
-                    double blo[3] = {k->origin[0] + i * k->cell - GRID_PAD_M,
-                                     k->origin[1] + j * k->cell - GRID_PAD_M,
-                                     k->origin[2] + m * k->cell - GRID_PAD_M};
-                    double side = k->cell + 2.0 * GRID_PAD_M;
+                    double blo[3] = {k->origin[0] + i * k->cell - k->pad,
+                                     k->origin[1] + j * k->cell - k->pad,
+                                     k->origin[2] + m * k->cell - k->pad};
+                    double side = k->cell + 2.0 * k->pad;
                     double bhi[3] = {blo[0] + side, blo[1] + side, blo[2] + side};
                     if (!segment_meets_box(a, b, blo, bhi)) continue;
                 }
@@ -166,14 +168,14 @@ static int first_hit(const Kernel *k, V3 a, V3 b, const int64_t *skip, int n_ski
                 for (int64_t e = k->cell_start[c]; e < k->cell_start[c + 1]; e++) {
                     int64_t face = k->cell_faces[e];
                     double ha = height(k, face, a), hb = height(k, face, b);
-                    if (!(ha >= -ON_FACE_M && hb < -ON_FACE_M)) continue;
+                    if (!(ha >= -k->on_face && hb < -k->on_face)) continue;
                     double drop = ha - hb;
                     double s = (drop > 0.0 && ha > 0.0) ? ha / drop : 0.0;
                     if (s >= best || (s == best && face >= best_face)) continue;
                     if (in_list(skip, n_skip, face)) continue;
                     double w[3];
                     bary(k, face, add_scaled(a, s, d), w);
-                    if (w[1] >= -BARY_TOL && w[2] >= -BARY_TOL && w[1] + w[2] <= 1.0 + BARY_TOL) {
+                    if (w[1] >= -k->bary && w[2] >= -k->bary && w[1] + w[2] <= 1.0 + k->bary) {
                         best = s;
                         best_face = face;
                     }
@@ -237,7 +239,7 @@ static int project_equalities(const Kernel *k, V3 x, const int64_t *faces, int n
 
 static int feasible(const Kernel *k, V3 q, const int64_t *faces, int n) {
     for (int i = 0; i < n; i++)
-        if (height(k, faces[i], q) < -ON_FACE_M) return 0;
+        if (height(k, faces[i], q) < -k->on_face) return 0;
     return 1;
 }
 
@@ -304,7 +306,7 @@ static V3 closest_on_triangle(V3 p, V3 a, V3 b, V3 c, int *region) {
 /* Part of face f lies outside g's plane: f and g make an inner (concave) corner. */
 static int inner(const Kernel *k, int64_t f, int64_t g) {
     for (int i = 0; i < 3; i++)
-        if (height(k, g, vertex(k, k->f[3 * f + i])) > ON_FACE_M) return 1;
+        if (height(k, g, vertex(k, k->f[3 * f + i])) > k->on_face) return 1;
     return 0;
 }
 
@@ -385,7 +387,7 @@ static V3 settle(const Kernel *k, V3 current, V3 x, const int64_t *met, int n_me
 static int on_planes(const Kernel *k, V3 q, int64_t *faces, int n) {
     int m = 0;
     for (int i = 0; i < n; i++)
-        if (fabs(height(k, faces[i], q)) < PLANE_M) faces[m++] = faces[i];
+        if (fabs(height(k, faces[i], q)) < k->plane) faces[m++] = faces[i];
     return m;
 }
 
@@ -415,7 +417,7 @@ static V3 constrain(const Kernel *k, V3 p, V3 x, int64_t *faces_out, int *n_out)
         double s;
         int64_t g;
         if (first_hit(k, current, target, cast_skip, n_cast, &s, &g)) {
-            int at_once = s * dist(current, target) < ON_FACE_M;
+            int at_once = s * dist(current, target) < k->on_face;
             if (at_once && in_list(met, n_met, g) && !released) goto turn;  /* on the spot */
             if (n_met < MAX_MET) met[n_met++] = g;
             int64_t kept[4];
@@ -453,7 +455,7 @@ static V3 constrain(const Kernel *k, V3 p, V3 x, int64_t *faces_out, int *n_out)
         int64_t nb = k->nb[3 * f + edge];
         double len = dist(current, target);
         if (nb >= 0 && !released &&
-            (in_list(walked, n_walked, nb) || (in_list(met, n_met, nb) && lam * len < ON_FACE_M))) {
+            (in_list(walked, n_walked, nb) || (in_list(met, n_met, nb) && lam * len < k->on_face))) {
             if (n_met + 2 <= MAX_MET) {  /* back on a face it has left */
                 met[n_met++] = f;
                 met[n_met++] = nb;
@@ -481,7 +483,7 @@ static V3 constrain(const Kernel *k, V3 p, V3 x, int64_t *faces_out, int *n_out)
         {
             int64_t face;
             V3 q = settle(k, current, x, met, n_met, &face);
-            if (height(k, face, x) < -ON_FACE_M) {
+            if (height(k, face, x) < -k->on_face) {
                 faces_out[0] = face;
                 *n_out = 1;
                 return q;
@@ -532,9 +534,10 @@ static void Kernel_dealloc(Kernel *self) {
 static int Kernel_init(Kernel *self, PyObject *args, PyObject *Py_UNUSED(kwds)) {
     PyObject *v, *f, *fd, *nb, *cv, *vfs, *vf, *ck, *cs, *cf;
     long long d0, d1, d2;
-    if (!PyArg_ParseTuple(args, "OOOOOOOOOO(ddd)d(LLL)i", &v, &f, &fd, &nb, &cv, &vfs, &vf, &ck,
-                          &cs, &cf, &self->origin[0], &self->origin[1], &self->origin[2],
-                          &self->cell, &d0, &d1, &d2, &self->max_steps))
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOO(ddd)d(LLL)i(dddd)", &v, &f, &fd, &nb, &cv, &vfs, &vf,
+                          &ck, &cs, &cf, &self->origin[0], &self->origin[1], &self->origin[2],
+                          &self->cell, &d0, &d1, &d2, &self->max_steps, &self->on_face,
+                          &self->plane, &self->bary, &self->pad))
         return -1;
     if (self->n_views) return PyErr_SetString(PyExc_RuntimeError, "kernel already set up"), -1;
     self->dims[0] = d0;
@@ -557,8 +560,10 @@ static int Kernel_init(Kernel *self, PyObject *args, PyObject *Py_UNUSED(kwds)) 
     self->nv = nv;
     self->nf = nf;
     self->ncells = ncells;
-    if (!(self->cell > 0.0) || self->max_steps < 1 || d0 < 1 || d1 < 1 || d2 < 1) {
-        PyErr_SetString(PyExc_ValueError, "kernel grid or max_steps out of range");
+    if (!(self->cell > 0.0) || !(self->on_face > 0.0) || !(self->plane > 0.0) ||
+        !(self->bary > 0.0) || !(self->pad > 0.0) || self->max_steps < 1 || d0 < 1 || d1 < 1 ||
+        d2 < 1) {
+        PyErr_SetString(PyExc_ValueError, "kernel grid, tolerances or max_steps out of range");
         return -1;
     }
     return 0;

@@ -25,6 +25,7 @@ class Kernel:
         cell: float,
         dims: tuple[int, int, int],
         max_steps: int,
+        tolerances: tuple[float, float, float, float],
         /,
     ) -> None: ...
     def constrain(self, proxy: Sequence[float], x: Sequence[float], /) -> tuple[Vec3, list[int]]:

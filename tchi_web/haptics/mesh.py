@@ -55,9 +55,17 @@ ON_FACE_M = 1e-9
 outside (`tchi_web.haptics.render`), so a segment starting there must still enter the face, or a
 touch-down landing 1e-11 m inside it would pass through (float32 PLY files make such landings
 common)."""
+PLANE_M = 1e-9
+"""A goal this close to a face's plane (m) is held by that face when the proxy settles: the
+projection's own rounding on a 1 m scene is about 1e-15 m, a finger's steps are millimetres."""
+BARY_TOL = 1e-9
+"""Barycentric slack of "inside the triangle" (dimensionless): a point on a shared edge is in
+both faces, so a cast along an edge cannot slip between them."""
 GRID_PAD_M = 1e-8
 """Faces' boxes are widened this much (m) when bucketed, so rounding at a cell's side cannot
 hide a face from a cast (the compiled kernel widens its cells alike)."""
+KERNEL_TOLERANCES = (ON_FACE_M, PLANE_M, BARY_TOL, GRID_PAD_M)
+"""What the compiled kernel is given: it defines no tolerance of its own."""
 MAX_CONSTRAINT_STEPS = 64
 """Casts, slides and edge walks one proxy tick may take. A tick at palpation speed needs 1-3; a
 3 m/s slide over a 1 mm mesh about 20. When it runs out the proxy stays where it got to, still
@@ -368,6 +376,7 @@ class MeshIndex:
             self.cell,
             (int(dims[0]), int(dims[1]), int(dims[2])),
             MAX_CONSTRAINT_STEPS,
+            KERNEL_TOLERANCES,
         )
 
     def first_hit(
