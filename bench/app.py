@@ -29,20 +29,17 @@ import sys
 import time
 from pathlib import Path
 
-import msgspec
 import numpy as np
 import websockets
-import zstandard
 from loop import machine_floor, versus_floor
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from conftest import CHROMIUM_FLAGS
+from guiclient import decode_frame
 
 from tchi_web.app.server import TchiApp
 from tchi_web.app.viewer import free_port
 from tchi_web.haptics.scene import SCENES
-
-_ZSTD = zstandard.ZstdDecompressor()
 
 
 def start_app() -> tuple[TchiApp, int]:
@@ -70,21 +67,10 @@ def loop_figures(app: TchiApp, seconds: float, window: float | None = None) -> d
     }
 
 
-def scene_updates(frame: bytes) -> int | None:
-    """How many new fingertip positions a viser frame (zstd-compressed msgpack) carries, or None
-    if it is not a frame of messages."""
-    if len(frame) < 16:
-        return None
-    size = int.from_bytes(frame[8:16], "little")
-    try:
-        body = msgspec.msgpack.decode(_ZSTD.decompress(frame[16 : 16 + size]))
-    except (zstandard.ZstdError, msgspec.DecodeError):
-        return None
-    messages = body.get("messages", []) if isinstance(body, dict) else []
+def scene_updates(frame: bytes) -> int:
+    """How many new fingertip positions one frame from the server carries."""
     return sum(
-        1
-        for m in messages
-        if isinstance(m, dict) and m.get("name") == "/tchi/fingertip" and "position" in m
+        1 for m in decode_frame(frame) if m.get("name") == "/tchi/fingertip" and "position" in m
     )
 
 
@@ -93,7 +79,7 @@ async def client(url: str, seconds: float, counts: list[int], index: int) -> Non
         start = None
         while True:
             message = await ws.recv()
-            updates = scene_updates(message) if isinstance(message, bytes) else None
+            updates = scene_updates(message) if isinstance(message, bytes) else 0
             if start is None:
                 if updates:
                     start = time.monotonic()  # the first live update after the initial scene

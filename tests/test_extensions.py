@@ -8,14 +8,20 @@ panel in a real chromium.
 """
 
 import importlib
+import os
 import re
+import signal
+import subprocess
 import sys
+import tempfile
 import threading
+import time
 
 import numpy as np
 import pytest
 from conftest import ROOT
-from webpage import open_page, wait_for
+from guiclient import GuiClient
+from webpage import free_port, open_page, wait_for
 
 from tchi_web.devices import (
     DeviceEmulator,
@@ -125,3 +131,108 @@ def test_a_panel_and_an_object_type_in_the_browser(examples, tmp_path, browser, 
     assert y == pytest.approx(app.station.loop.state.step.position[1], abs=0.002)
     page.close()
     wait_for(lambda: not app.panels, what="the departed page's panels dropped")
+
+
+def _wait_line(proc, start: str, timeout: float = 60.0) -> str:
+    """The first stdout line of ``proc`` that starts with ``start`` (the process's own word
+    that it is ready)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if line.startswith(start):
+            return line
+        if not line and proc.poll() is not None:
+            raise AssertionError(f"exited {proc.returncode}: {proc.stderr.read()}")
+    raise AssertionError(f"no line starting {start!r} within {timeout} s")
+
+
+@pytest.mark.slow
+def test_the_extensions_installed_as_a_package_work_from_tchi_web_serve(tmp_path):
+    """The README's transport, object type and panel shipped as a package of their own, with
+    entry points, installed (pip, into a folder on PYTHONPATH) and used from the command line:
+    ``tchi-web emulate`` listens on the new transport, ``tchi-web serve`` drives it, draws the
+    new object and shows the new panel to a (headless) client."""
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```py\n(# Example: [^\n]*\n.*?)```", text, flags=re.S)
+    package = tmp_path / "src" / "tchi_demo_extension"
+    package.mkdir(parents=True)
+    (package / "__init__.py").write_text('"""The README\'s extensions as a package."""\n')
+    for name, block in zip(("transport", "ball", "panel"), blocks[1:], strict=True):
+        (package / f"{name}.py").write_text(block)
+    (tmp_path / "src" / "pyproject.toml").write_text(
+        '[build-system]\nrequires = ["setuptools>=61"]\nbuild-backend = "setuptools.build_meta"\n'
+        '[project]\nname = "tchi-demo-extension"\nversion = "0.1"\n'
+        '[project.entry-points."tchi_web.devices"]\nunixgram = "tchi_demo_extension.transport"\n'
+        '[project.entry-points."tchi_web.objects"]\nball = "tchi_demo_extension.ball"\n'
+        '[project.entry-points."tchi_web.panels"]\n'
+        'height = "tchi_demo_extension.panel:HeightPanel"\n'
+        '[tool.setuptools]\npackages = ["tchi_demo_extension"]\n'
+    )
+    target = tmp_path / "site"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--target",
+            str(target),
+            str(tmp_path / "src"),
+        ],
+        check=True,
+        capture_output=True,
+    )
+    env = {**os.environ, "PYTHONPATH": str(target)}
+    scene = ball_scene(tmp_path)
+    sock = tempfile.mkdtemp(prefix="tchi-ext-") + "/device.sock"  # AF_UNIX paths are short
+    command = [sys.executable, "-m", "tchi_web"]
+    emulator = subprocess.Popen(
+        [*command, "emulate", "--listen", f"unixgram://{sock}", "--scene", str(scene)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    server = None
+    try:
+        _wait_line(emulator, "listening on")
+        port = free_port()
+        server = subprocess.Popen(
+            [
+                *command,
+                "serve",
+                "--scene",
+                str(scene),
+                "--device",
+                f"unixgram://{sock}",
+                "--port",
+                str(port),
+                "--no-record",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        _wait_line(server, "tchi-web serving")
+        client = GuiClient(f"http://127.0.0.1:{port}")
+        try:
+            wait_for(lambda: client.seen("/scene/ball"), timeout=30, what="the ball drawn")
+            wait_for(lambda: client.seen("Height"), timeout=30, what="the installed panel")
+            wait_for(
+                lambda: client.seen("Fingertip height y = 0."), timeout=30, what="its read-out"
+            )
+        finally:
+            client.close()
+    finally:
+        for proc in (server, emulator):
+            if proc is not None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+    assert server is not None and server.returncode == 0, server.stderr.read()

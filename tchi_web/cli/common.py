@@ -9,7 +9,6 @@ from collections.abc import Callable
 from typing import Any, NoReturn
 
 from tchi_web.core import TchiError
-from tchi_web.devices.recording import MODES
 
 
 class UsageError(TchiError):
@@ -41,6 +40,7 @@ def scene_argument(p: argparse.ArgumentParser, what: str = "") -> None:
 
 
 def mode_argument(p: argparse.ArgumentParser) -> None:
+    from tchi_web.devices.recording import MODES
     p.add_argument(
         "--mode", choices=MODES, default="force", help="servo control mode (default force)"
     )
@@ -72,12 +72,43 @@ def server_arguments(p: argparse.ArgumentParser, port: int = 8080, *, mode: bool
         mode_argument(p)
 
 
-def listening(command: str, args: argparse.Namespace, make: Callable[[], Any]) -> tuple:
-    """The server ``make`` builds on ``args.host``/``args.port``, and an event set by SIGTERM
-    or SIGINT; a bad port or an address in use is one line (exit 2)."""
-    import signal
-    import threading
+class StopSignal:
+    """Set by SIGTERM or SIGINT once installed. The handler only assigns an attribute: a
+    handler that took a lock (``threading.Event.set``) could wait forever for the lock its own
+    thread holds inside ``Event.wait``."""
 
+    POLL_S = 0.05
+    """`wait` looks at the flag this often, s: a signal stops a server within it."""
+
+    def __init__(self) -> None:
+        import signal
+
+        self.signalled = False
+
+        def handler(signum: int, frame: Any) -> None:
+            self.signalled = True
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, handler)
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Until a signal came or ``timeout`` (s) passed; whether a signal came."""
+        import time
+
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self.signalled:
+            left = (
+                self.POLL_S if deadline is None else min(self.POLL_S, deadline - time.monotonic())
+            )
+            if left <= 0:
+                break
+            time.sleep(left)
+        return self.signalled
+
+
+def listening(command: str, args: argparse.Namespace, make: Callable[[], Any]) -> tuple:
+    """The server ``make`` builds on ``args.host``/``args.port``, and a `StopSignal`; a bad
+    port or an address in use is one line (exit 2)."""
     if not 0 < args.port < 65536:
         raise UsageError(f"tchi-web {command}: --port must be 1-65535, got {args.port}")
     try:
@@ -85,10 +116,7 @@ def listening(command: str, args: argparse.Namespace, make: Callable[[], Any]) -
     except OSError as exc:
         where = f"{args.host}:{args.port}"
         raise UsageError(f"tchi-web {command}: cannot serve on {where} ({exc})") from None
-    done = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: done.set())
-    return server, done
+    return server, StopSignal()
 
 
 def scene_path(value: str | None):

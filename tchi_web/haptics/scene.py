@@ -418,7 +418,8 @@ def load_scene(path: str | Path) -> Scene:
         path = SCENES / path.name
     file = str(path)
     if not path.is_file():
-        raise SceneError(f"{file}: no such scene file")
+        bundled = ", ".join(sorted(p.name for p in SCENES.glob("*.toml")))
+        raise SceneError(f"{file}: no such scene file (the bundled scenes: {bundled})")
     try:
         data = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

@@ -1,0 +1,90 @@
+"""A headless client of a viser server: a real websocket, no browser.
+
+It connects as viser's page does (the ``viser-v<version>`` subprotocol), receives and decodes
+every frame the server sends (zstd-compressed msgpack, as the page's worker decodes it), and
+sends what the page sends when a widget is used (a ``GuiUpdateMessage`` for the widget's id).
+The panels' tests use it to drive real `ClientHandle` objects without chromium; ``bench/app.py``
+uses `decode_frame` to count what its clients receive.
+"""
+
+import threading
+import time
+
+import msgspec
+import viser
+import websockets.sync.client
+import zstandard
+
+_ZSTD = zstandard.ZstdDecompressor()
+
+
+def decode_frame(frame: bytes) -> list[dict]:
+    """The messages of one frame from a viser server (8 bytes, a little-endian length, the
+    compressed msgpack body, then raw buffers); [] if it is not a frame of messages."""
+    if not isinstance(frame, bytes) or len(frame) < 16:
+        return []
+    size = int.from_bytes(frame[8:16], "little")
+    try:
+        body = msgspec.msgpack.decode(_ZSTD.decompress(frame[16 : 16 + size]))
+    except (zstandard.ZstdError, msgspec.DecodeError):
+        return []
+    messages = body.get("messages", []) if isinstance(body, dict) else []
+    return [m for m in messages if isinstance(m, dict)]
+
+
+class GuiClient:
+    """One headless browser-less client of the viser server at ``url`` (http://HOST:PORT)."""
+
+    def __init__(self, url: str):
+        ws_url = url.replace("http://", "ws://", 1)
+        self.ws = websockets.sync.client.connect(
+            ws_url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None
+        )
+        self.messages: list[dict] = []
+        self._lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        try:
+            for frame in self.ws:
+                decoded = decode_frame(frame)
+                with self._lock:
+                    self.messages.extend(decoded)
+        except websockets.ConnectionClosed:
+            pass
+
+    def seen(self, text: str) -> bool:
+        """Whether any message received so far carries ``text`` (a label, a markdown...)."""
+        with self._lock:
+            return any(text in repr(m) for m in self.messages)
+
+    def set(self, handle, value) -> None:
+        """Use a widget as a person would: its new ``value`` sent from this client."""
+        message = {
+            "type": "GuiUpdateMessage",
+            "uuid": handle._impl.uuid,
+            "updates": {"value": value},
+        }
+        self.ws.send(msgspec.msgpack.encode(message))
+
+    def click(self, button) -> None:
+        """Press a button."""
+        self.set(button, True)
+
+    def close(self) -> None:
+        self.ws.close()
+        self._reader.join(5.0)
+
+
+def panel_of(app, cls, before: set[int], timeout: float = 20.0):
+    """The ``cls`` panel of the one client that connected to ``app`` since ``before`` (client
+    ids), once its panels are built."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with app.lock:
+            new = [panels for cid, panels in app.panels.items() if cid not in before]
+        if new:
+            return next(p for p in new[0] if isinstance(p, cls))
+        time.sleep(0.02)
+    raise AssertionError(f"no new client's {cls.__name__} within {timeout} s")

@@ -1,0 +1,137 @@
+"""The station (the app's one owner of state) without a browser, its panels driven by a
+headless websocket client of a real viser server, and the trial metrics the servo process
+follows from every tick."""
+
+import itertools
+import math
+import time
+
+import numpy as np
+import pytest
+from guiclient import GuiClient, panel_of
+from webpage import TOKEN, wait_for
+
+from tchi_web.app.panels import DevicePanel, ForcePanel, RolePanel
+from tchi_web.app.station import Station
+from tchi_web.core import TchiError
+from tchi_web.devices import ServoLoop, open_device
+from tchi_web.devices.process import LoopProcess, ResetMetrics
+from tchi_web.haptics import SCENES, load_scene
+from tchi_web.haptics.scene import TOUCH_RADIUS_M, ContactMetrics
+
+
+def test_a_station_changes_its_settings_and_tells_its_listeners():
+    station = Station(SCENES / "paper_example_2.toml", device="sim", record=False)
+    heard = []
+    station.subscribe(heard.append)
+    station.start()
+    try:
+        wait_for(lambda: station.loop.state is not None, what="the loop's first state")
+        station.set_geometry(1.0, 1.1)
+        assert (station.scene.geometry.lx, station.scene.geometry.lz) == (1.0, 1.1)
+        assert heard[-2:] == ["geometry", "settings"]
+        station.set_limits(0.1, 1000.0, 0.01)  # t_max is capped by the motors
+        assert station.scene.limits.t_max == pytest.approx(station.scene.hardware.t_max)
+        with pytest.raises(ValueError, match="t_min"):
+            station.set_limits(5.0, 1.0, 0.01)
+        check = station.set_force(
+            source="typed", typed=(-0.5, -1.0, -0.5), strategy="nearest", show_force_set=True
+        )
+        assert check is not None and not check.feasible  # Example 2 is infeasible
+        d = station.compute_display()
+        assert d.force_set is not None and np.allclose(d.desired, (-0.5, -1.0, -0.5))
+        station.show_paper_example(1)
+        assert station.tour_step == 1 and "Example 1" in station.tour_caption()
+        assert (station.scene.geometry.lx, station.scene.limits.t_min) == (0.8, 0.0)
+        station.back_to_the_scene()
+        assert station.tour_step == 0 and heard[-1] == "tour"
+        assert station.scene.geometry.lx == pytest.approx(0.8)
+        with pytest.raises(TchiError, match="direction"):
+            station.workspace_slice(np.zeros(3), 0.3, "feasible")
+        piece = station.workspace_slice(np.array([0.0, -1.0, 0.0]), 0.3, "largest force")
+        assert piece.points.shape == (120 * 120, 3) and piece.colours.dtype == np.uint8
+        assert station.workspace_legend.startswith("Slice at y = 0.3 m")
+        assert not station.unlock(7, "wrong") and not station.is_instructor(7)
+        assert station.unlock(7, station.token) and station.is_instructor(7)
+        station.forget(7)
+        assert not station.is_instructor(7)
+    finally:
+        station.stop()
+
+
+def test_the_panels_without_a_browser(make_app):
+    """Two websocket clients of a real viser server: a viewer's edit is refused and put back;
+    an instructor's reaches the station and every other client's widgets."""
+    app = make_app("wall.toml", device="sim", record=False)
+    lx = app.station.scene.geometry.lx
+    viewer = GuiClient(app.url)
+    viewer_device = panel_of(app, DevicePanel, set())
+    instructor = GuiClient(app.url)
+    ids = {viewer_device.client.client_id}
+    device = panel_of(app, DevicePanel, ids)
+    role = panel_of(app, RolePanel, ids)
+    force = panel_of(app, ForcePanel, ids)
+    try:
+        viewer.set(viewer_device.lx, lx + 0.2)  # a viewer: refused, the widget put back
+        wait_for(lambda: viewer.seen("Unlock the instructor role"), what="the refusal")
+        assert app.station.scene.geometry.lx == lx and viewer_device.lx.value == lx
+        instructor.set(role.token, TOKEN)
+        wait_for(lambda: role.token.value == TOKEN, what="the token typed")
+        instructor.click(role.unlock)
+        wait_for(lambda: app.is_instructor(device.client), what="the role unlocked")
+        assert not device.lx.disabled and viewer_device.lx.disabled
+        instructor.set(device.lx, lx + 0.2)
+        wait_for(lambda: app.station.scene.geometry.lx == pytest.approx(lx + 0.2), what="Lx")
+        wait_for(lambda: viewer_device.lx.value == pytest.approx(lx + 0.2), what="synced")
+        instructor.set(force.source, "typed")
+        wait_for(lambda: app.station.force_source == "typed", what="the typed force")
+        assert force.source.value == "typed" and viewer_device.client is not device.client
+    finally:
+        viewer.close()
+        instructor.close()
+    wait_for(lambda: not app.panels, what="the departed clients' panels dropped")
+
+
+def test_the_servo_loop_feeds_every_tick_to_its_observers():
+    """The trial's metrics follow every tick: the peak force is the largest rendered force of
+    all ticks in contact, not of the ones a 40 Hz publisher happened to sample."""
+    scene = load_scene(SCENES / "wall.toml")
+    device = open_device("sim?script=push&speed=0.1", scene, rate_hz=1000.0)
+    loop = ServoLoop(device, scene, realtime=False)
+    metrics = ContactMetrics(np.zeros((0, 3)), [], TOUCH_RADIUS_M)
+    ticks = []
+    loop.observers.append(lambda tick: metrics.observe(tick.step.t, tick.step))
+    loop.observers.append(ticks.append)
+    loop.run(2.0)
+    assert len(ticks) == loop.stats.ticks == 2000
+    forces = [math.hypot(*t.step.rendered) for t in ticks if t.step.in_contact]
+    assert forces and metrics.peak_n == max(forces)
+    sampled = max(math.hypot(*t.step.rendered) for t in ticks[::25] if t.step.in_contact)
+    assert metrics.peak_n >= sampled
+    pairs = list(itertools.pairwise(ticks))
+    path = sum(math.dist(a.step.position, b.step.position) for a, b in pairs)
+    contact = sum(b.step.t - a.step.t for a, b in pairs if b.step.in_contact)
+    assert metrics.path_m == pytest.approx(path, rel=1e-9)
+    assert metrics.contact_s == pytest.approx(contact, rel=1e-9)
+
+
+def test_the_servo_process_publishes_the_trial_metrics_and_resets_them():
+    scene = load_scene(SCENES / "back.toml")
+    sites = list(scene.anatomy.sites)
+    loop = LoopProcess(
+        scene.path, "sim?script=palpate", start=scene.start, objects=[o.name for o in scene.objects]
+    )
+    loop.start()
+    try:
+        wait_for(lambda: loop.state is not None, what="the loop's first state")
+        wait_for(lambda: loop.metrics(sites).touched, timeout=30, what="a candidate site palpated")
+        before = loop.metrics(sites)
+        assert before.path_m > 0 and before.peak_n > 0 and before.contact_s > 0
+        assert set(before.touched) <= set(sites)
+        loop.send(ResetMetrics())
+        wait_for(lambda: loop.metrics(sites).path_m < before.path_m, what="the reset")
+        time.sleep(0.2)
+        after = loop.metrics(sites)
+        assert 0 < after.path_m < before.path_m
+    finally:
+        loop.stop()
