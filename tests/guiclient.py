@@ -1,6 +1,7 @@
 """A headless client of a viser server: a real websocket, no browser.
 
-It connects as viser's page does (the ``viser-v<version>`` subprotocol), receives and decodes
+It connects as viser's page does (the ``viser-v<version>`` subprotocol, then its camera),
+receives and decodes
 every frame the server sends (zstd-compressed msgpack, as the page's worker decodes it), and
 sends what the page sends when a widget is used (a ``GuiUpdateMessage`` for the widget's id).
 The panels' tests use it to drive real `ClientHandle` objects without chromium; ``bench/app.py``
@@ -44,6 +45,20 @@ class GuiClient:
         self._lock = threading.Lock()
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
+        # viser counts a page as connected once it reports its camera, as the page's first act
+        camera = {
+            "type": "ViewerCameraMessage",
+            "wxyz": (1.0, 0.0, 0.0, 0.0),
+            "position": (0.0, 0.0, -2.0),
+            "fov": 1.0,
+            "near": 0.01,
+            "far": 100.0,
+            "image_height": 800,
+            "image_width": 1280,
+            "look_at": (0.0, 0.0, 0.0),
+            "up_direction": (0.0, -1.0, 0.0),
+        }
+        self.ws.send(msgspec.msgpack.encode(camera))
 
     def _read(self) -> None:
         try:

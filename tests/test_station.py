@@ -34,15 +34,22 @@ def test_a_station_changes_its_settings_and_tells_its_listeners():
         assert station.scene.limits.t_max == pytest.approx(station.scene.hardware.t_max)
         with pytest.raises(ValueError, match="t_min"):
             station.set_limits(5.0, 1.0, 0.01)
+        station.show_paper_example(2)  # the paper's pose and Example 2's force
+        assert station.tour_step == 2 and "Example 2" in station.tour_caption()
+        assert (station.scene.geometry.lx, station.scene.limits.t_min) == (0.8, 0.0)
+        assert station.force_source == "typed" and heard[-1] == "tour"
+        wait_for(
+            lambda: np.allclose(
+                station.compute_display().position, (-0.525, 0.2747, -0.0944), atol=2e-3
+            ),
+            what="the finger at the paper's pose",
+        )
         check = station.set_force(
             source="typed", typed=(-0.5, -1.0, -0.5), strategy="nearest", show_force_set=True
         )
         assert check is not None and not check.feasible  # Example 2 is infeasible
         d = station.compute_display()
         assert d.force_set is not None and np.allclose(d.desired, (-0.5, -1.0, -0.5))
-        station.show_paper_example(1)
-        assert station.tour_step == 1 and "Example 1" in station.tour_caption()
-        assert (station.scene.geometry.lx, station.scene.limits.t_min) == (0.8, 0.0)
         station.back_to_the_scene()
         assert station.tour_step == 0 and heard[-1] == "tour"
         assert station.scene.geometry.lx == pytest.approx(0.8)

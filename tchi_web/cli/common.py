@@ -41,6 +41,7 @@ def scene_argument(p: argparse.ArgumentParser, what: str = "") -> None:
 
 def mode_argument(p: argparse.ArgumentParser) -> None:
     from tchi_web.devices.recording import MODES
+
     p.add_argument(
         "--mode", choices=MODES, default="force", help="servo control mode (default force)"
     )

@@ -65,6 +65,11 @@ def serve_app(
     if app.trainer is not None:
         print(f"training results: {app.trainer.store.url}", flush=True)
     print(f"instructor token: {app.station.token}", flush=True)
+    st = app.station
+    if st.recording is not None:
+        print(f"recording to {st.recording} (--no-record starts without)", flush=True)
+    else:
+        print(f"not recording; recordings are kept in {st.recordings}", flush=True)
     while not done.wait(0.2):
         if app.station.loop.stats.link_lost:
             print(

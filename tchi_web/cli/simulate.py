@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -79,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
     pipeline.reset(first[2])
     recorder = Recorder.for_output(args.out, objects=[o.name for o in scene.objects], meta=meta)
     steps = contact = 0
+    began = time.perf_counter()
+    t_first = t_last = float(first[1])
     try:
         for k, (where, t, position) in enumerate(itertools.chain([first], samples), start=1):
             try:
@@ -89,9 +92,15 @@ def run(args: argparse.Namespace) -> int:
             recorder.append(TickState(step=step, lengths=(L[0], L[1], L[2]), seq=k))
             steps += 1
             contact += step.in_contact
+            t_last = t
     except BaseException:  # a bad row or ^C: no half-written output is left behind
         recorder.discard()
         raise
     recorder.close()
-    print(f"{steps} steps -> {args.out} ({contact} in contact)")
+    spent = time.perf_counter() - began
+    covered = t_last - t_first
+    print(
+        f"{steps} steps -> {args.out} ({contact} in contact): {covered:.1f} s of fingertip "
+        f"motion rendered in {spent:.1f} s, {covered / spent:.1f}x real time"
+    )
     return 0
