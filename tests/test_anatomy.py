@@ -86,6 +86,7 @@ def test_most_contact_forces_are_renderable_where_students_palpate(back):
     assert ok.mean() == pytest.approx(0.76, abs=0.005)  # the README's 76% of the skin
 
 
+@pytest.mark.slow
 def test_generation_reproduces_the_committed_assets(back):
     fresh = generate_back(back.parameters)
     np.testing.assert_allclose(fresh.skin.vertices, back.skin.vertices, atol=1e-9)

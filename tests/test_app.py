@@ -218,6 +218,7 @@ def test_a_viewer_without_the_token_cannot_change_parameters(browser, app):
     page.close()
 
 
+@pytest.mark.slow
 def test_serve_command_starts_prints_and_stops_cleanly():
     port = free_port()
     proc = subprocess.Popen(
@@ -252,12 +253,14 @@ def test_serve_command_starts_prints_and_stops_cleanly():
     assert proc.returncode == 0 and "cables at t_min" in out
 
 
+@pytest.mark.slow
 def test_serve_with_an_unreachable_device_is_one_line_and_exit_2(cli):
     run = cli("serve", "--device", "udp://127.0.0.1:9", "--port", str(free_port()))
     assert run.rc == 2 and "no answer" in run.err and len(run.err.strip().splitlines()) == 1
     assert "Traceback" not in run.err
 
 
+@pytest.mark.slow
 def test_serve_bad_arguments(cli):
     run = cli("serve", "--port", "0")
     assert run.rc == 2 and "--port" in run.err and len(run.err.strip().splitlines()) == 1

@@ -198,6 +198,7 @@ def test_a_frame_that_arrives_while_the_host_is_held_up_is_not_late_forever():
     assert transport.stats.received == 21 and transport.stats.late <= 2
 
 
+@pytest.mark.slow
 def test_driver_against_the_emulator_over_udp(emulator, tmp_path):
     emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL, "--script", "push")
     out = tmp_path / "run.csv"
@@ -229,6 +230,7 @@ def test_driver_against_the_emulator_over_udp(emulator, tmp_path):
     assert emu.proc.returncode == 0
 
 
+@pytest.mark.slow
 def test_driver_against_the_emulator_over_a_pty(emulator):
     emu = emulator("--listen", "serial://pty", "--scene", WALL)
     assert emu.uri.startswith("serial:///dev/")
@@ -291,6 +293,7 @@ class LossyRelay(threading.Thread):
                 self.sock.sendto(*self.held.pop())
 
 
+@pytest.mark.slow
 def test_a_lossy_corrupting_link_is_survived_and_counted(emulator):
     emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL, "--script", "push")
     relay = LossyRelay(emu.port)
@@ -315,6 +318,7 @@ def test_a_lossy_corrupting_link_is_survived_and_counted(emulator):
     assert relay.counts["dropped"] > 500
 
 
+@pytest.mark.slow
 def test_emulator_killed_mid_run_drops_to_t_min_and_exits_3(emulator, tmp_path):
     emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL, "--script", "push")
     rec = tmp_path / "lost.tchi"
@@ -336,6 +340,7 @@ def test_emulator_killed_mid_run_drops_to_t_min_and_exits_3(emulator, tmp_path):
     assert data["t"][-1] - data["t"][live[-1]] <= 0.050  # link declared lost within 50 ms
 
 
+@pytest.mark.slow
 def test_host_killed_mid_run_trips_the_emulator_watchdog(emulator):
     monitor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     monitor.bind(("127.0.0.1", 0))
@@ -418,6 +423,7 @@ def test_recording_cut_by_sigkill_reads_back(tmp_path):
     assert np.all(data["t1"] >= 0.22)
 
 
+@pytest.mark.slow
 def test_paper_figure_7_reproduced(cli, tmp_path):
     """scenes/wall.toml, the simulated user moving +y into the wall under force control."""
     out = tmp_path / "fig7.csv"
@@ -602,6 +608,7 @@ def test_tensions_stay_in_limits_in_every_mode(mode):
         (["--device", "udp://127.0.0.1:9"], "no answer"),
     ],
 )
+@pytest.mark.slow
 def test_run_bad_arguments(cli, args, needle):
     run = cli("run", "--scene", WALL, "--duration", "0.2", *args)
     assert run.rc == 2, run.out + run.err
@@ -614,6 +621,7 @@ def test_emulate_bad_arguments(cli):
     assert run.rc == 2 and "--listen" in run.err
 
 
+@pytest.mark.slow
 def test_replay_plays_a_recording_back(cli, tmp_path):
     rec = tmp_path / "push.tchi"
     assert (

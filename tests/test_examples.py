@@ -7,6 +7,9 @@ import sys
 import pytest
 from conftest import ROOT
 
+pytestmark = pytest.mark.slow  # packages built and installed, or scripts run whole
+
+
 EXAMPLES = sorted((ROOT / "examples").glob("[0-9][0-9]_*.py"))
 EXPECT = {  # a line each example must print
     "01_numeric_core.py": r"tensions T = \[ 1\.206 -0\.187  0\.938\] N",

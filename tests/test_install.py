@@ -18,6 +18,8 @@ import pytest
 from conftest import ROOT
 from webpage import free_port
 
+pytestmark = pytest.mark.slow  # packages built and installed, or scripts run whole
+
 
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):

@@ -160,6 +160,7 @@ def test_the_conformance_checklist_passes(device):
     assert len(result["checks"]) == 10
 
 
+@pytest.mark.slow
 def test_a_second_run_against_a_running_device_renders_and_a_stall_is_recovered(device, tmp_path):
     """The old emulator dropped the second run's commands (its sequence restarted at 1) and
     the host never re-enabled after a watchdog: force was gone for good. Now each run's ENABLE

@@ -128,6 +128,7 @@ def random_path(
     return np.array(points[: ticks + 1])
 
 
+@pytest.mark.slow
 @settings(
     max_examples=int(os.environ.get("TCHI_PROPERTY_EXAMPLES", "40")),
     deadline=None,
@@ -269,6 +270,7 @@ def skin(back_scene):
     return mesh, inner, index
 
 
+@pytest.mark.slow
 @settings(
     max_examples=int(os.environ.get("TCHI_PROPERTY_EXAMPLES", "40")) // 8,
     deadline=None,

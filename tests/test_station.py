@@ -122,6 +122,7 @@ def test_the_servo_loop_feeds_every_tick_to_its_observers():
     assert metrics.contact_s == pytest.approx(contact, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_the_servo_process_publishes_the_trial_metrics_and_resets_them():
     scene = load_scene(SCENES / "back.toml")
     sites = list(scene.anatomy.sites)

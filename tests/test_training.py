@@ -151,6 +151,7 @@ def test_bad_input_is_named(scene):
         TrainingSession(load_scene("wall.toml"), student="a")
 
 
+@pytest.mark.slow
 def test_a_simulated_cohort_reproduces_the_vhb_study(scene):
     """89 students, pre-test, six practice sessions, post-test; each student's Weber fraction
     starts from the study's pre-test distribution (28%, SD 9.5%) and halves with practice: the

@@ -148,6 +148,7 @@ def test_the_dashboard_is_for_instructors_and_draws_the_learning_curves(browser,
     wait_for(lambda: "bob" not in store.students(), what="bob deleted")
 
 
+@pytest.mark.slow
 def test_train_simulates_a_course_into_the_store(cli, tmp_path):
     url = f"sqlite:///{tmp_path / 'course.db'}"
     run = cli(

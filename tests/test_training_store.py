@@ -134,6 +134,7 @@ def test_a_session_killed_mid_way_keeps_every_answered_trial(url):
     assert [t.number for t in trials] == list(range(1, len(trials) + 1))
 
 
+@pytest.mark.slow
 def test_concurrent_stations_lose_nothing(url):
     open_store(url).close()  # create the schema first, as the first station does
     procs = [

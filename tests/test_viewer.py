@@ -252,6 +252,7 @@ def test_mcap_export_puts_every_message_at_its_time(tmp_path, cli, palpation):
 # ----------------------------------------------------------------------------- playback
 
 
+@pytest.mark.slow
 def test_haptic_playback_leads_the_finger_along_the_recorded_path(tmp_path, cli, palpation):
     out = tmp_path / "led.tchi"
     run = cli(
@@ -282,6 +283,7 @@ def test_haptic_playback_leads_the_finger_along_the_recorded_path(tmp_path, cli,
     assert np.all(led.data["mode"] == 1)
 
 
+@pytest.mark.slow
 def test_playback_marks_what_the_cables_cannot_render(tmp_path, cli):
     """A path that jumps 8 cm away from the base asks for a force no cable can pull: the
     stretch is listed and marked in the recording of the playback, where the viewer shows it."""
