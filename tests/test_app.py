@@ -171,7 +171,7 @@ def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_ov
     page.get_by_text("simulated student").wait_for(timeout=90000)
     SHOTS.mkdir(parents=True, exist_ok=True)
     page.wait_for_timeout(1500)  # the client fades the scene in (a picture for the docs)
-    page.screenshot(path=str(SHOTS / "app_live.png"))
+    page.screenshot(path=str(SHOTS / "app_live.png"), timeout=90000)
     unlock(page)
     mark = live.station.scene.anatomy.landmarks["T9"]
     goal = np.array(mark["skin"]) + 0.05 * np.array(mark["normal"])

@@ -26,7 +26,7 @@ def test_paper_example_2_shows_infeasible(browser, example_2):
     point = node_position(page, "/tchi/projection/point")
     assert point == pytest.approx([-0.662, 0.0, -0.232], abs=1e-3)  # the paper's x0, z0
     page.wait_for_timeout(1500)
-    page.screenshot(path=str(SHOTS / "paper_example_2.png"))
+    page.screenshot(path=str(SHOTS / "paper_example_2.png"), timeout=90000)
     # The guided tour: Example 3 is feasible, its projection green.
     unlock(page)
     page.get_by_role("button", name="Example 3").click()
@@ -41,7 +41,7 @@ def test_paper_example_2_shows_infeasible(browser, example_2):
         ),
         what="a green projection point",
     )
-    page.screenshot(path=str(SHOTS / "paper_example_3.png"))
+    page.screenshot(path=str(SHOTS / "paper_example_3.png"), timeout=90000)
     page.close()
 
 

@@ -51,7 +51,7 @@ def test_a_student_trains_by_clicking_and_sees_feedback(browser, trainer_app):
     assert tuple(trainer.markers[second.site].color) == TRUTH_GREEN
     assert tuple(trainer.markers[wrong].color) == WRONG_RED
     SHOTS.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(SHOTS / "training_feedback.png"))
+    page.screenshot(path=str(SHOTS / "training_feedback.png"), timeout=90000)
     assert trainer.phase == "feedback"  # it waits for the true site to be palpated, or Next
     # The student palpates the true site: the hand presses it, the trial moves on by itself.
     mark = app.station.scene.anatomy.sites[second.site]
@@ -137,7 +137,7 @@ def test_the_dashboard_is_for_instructors_and_draws_the_learning_curves(browser,
         return sum(1 for n in inked if n > 200)
 
     wait_for(lambda: drawn_charts() >= 3, timeout=60, what="three drawn uPlot charts")
-    page.screenshot(path=str(SHOTS / "training_dashboard.png"), full_page=True)
+    page.screenshot(path=str(SHOTS / "training_dashboard.png"), full_page=True, timeout=90000)
     with page.expect_download(timeout=60000) as download:
         page.get_by_role("button", name="Export CSV").click(timeout=60000)
     with open(download.value.path()) as f:

@@ -354,7 +354,7 @@ def test_the_viewer_draws_the_recording_at_the_scrubbed_time(browser, viewer, pa
         )
     page.get_by_text(f"t = {11.5:.3f} s").wait_for(timeout=30000)
     SHOTS.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(SHOTS / "viewer.png"))
+    page.screenshot(path=str(SHOTS / "viewer.png"), timeout=90000)
     assert page.evaluate("() => !!window.__viserMutable.nodeRefFromName['/viewer/trail']")
     assert page.evaluate("() => !!window.__viserMutable.nodeRefFromName['/compare/trail']")
     assert page.evaluate("() => !!window.__viserMutable.nodeRefFromName['/scene/back']")

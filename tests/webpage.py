@@ -21,6 +21,10 @@ DRAFT_DPR = 0.25
 """Device pixels per CSS pixel of the 3D view of a page that no test looks at (viser's
 ``fixedDpr``): software WebGL's cost grows with the pixels drawn, the layout stays the same."""
 
+PAGE_TIMEOUT_MS = 120_000
+"""The longest any wait of a test page may take, ms (a ceiling: each wait ends when what it
+checks is there)."""
+
 OPEN_PAGES: list = []
 """Pages opened by `open_page`, closed by the ``conftest`` after each test."""
 
@@ -81,6 +85,9 @@ def open_page(browser, url, *, sharp=False, width=1280, height=800):
     them with `settled_screenshot`); other pages draw it at `DRAFT_DPR`.
     """
     page = browser.new_page(viewport={"width": width, "height": height})
+    # Every wait of a page is for what it checks (an element, a function, a picture); on a busy
+    # machine software WebGL can take a minute to draw, so none gives up at playwright's 30 s.
+    page.set_default_timeout(PAGE_TIMEOUT_MS)
     OPEN_PAGES.append(page)
     page.add_init_script(_PACED_FRAMES)
     page.goto(url if sharp else f"{url.rstrip('/')}/?fixedDpr={DRAFT_DPR}")
