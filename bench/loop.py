@@ -3,9 +3,11 @@
 Starts ``tchi-web emulate`` as a separate process on 127.0.0.1, runs the servo loop against it
 for ``--seconds`` (60 by default) with the wall scene (the emulated user pushing into the wall),
 then again with the haptic back scene (the emulated student palpating the 12 candidate sites
-and the midline, over and over),
-and prints for each: achieved rate, period jitter p50/p99, the share of periods over 2 ms,
-missed deadlines, link counters and the mean time per stage.
+and the midline, over and over), and a third time on the back with the observer the app's servo
+process feeds every tick (the training's `ContactMetrics`: path, forces, the time near each
+site), and prints for each: achieved rate, period jitter p50/p99, the share of periods over 2 ms,
+missed deadlines, link counters and the mean time per stage; for the third, the apply stage's
+cost of the observer (its "record" stage against the second run's).
 
 First it measures the machine's floor: the loop's own wait (same priority, same sleep-then-spin)
 with no work at all, in the same process. Periods over 2 ms there come from the machine (a
@@ -24,10 +26,12 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from tchi_web.devices.realtime import PeriodTally, realtime_section
 from tchi_web.devices.registry import open_device
-from tchi_web.devices.servo import ServoLoop
-from tchi_web.haptics.scene import SCENES, load_scene
+from tchi_web.devices.servo import LoopStats, ServoLoop
+from tchi_web.haptics.scene import SCENES, TOUCH_RADIUS_M, ContactMetrics, load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,7 +77,9 @@ def versus_floor(share: float, floor: float) -> str:
     return f"{share / floor:.2f}x the machine floor"
 
 
-def run(scene_name: str, script: str, seconds: float, floor: float) -> None:
+def run(
+    scene_name: str, script: str, seconds: float, floor: float, *, observe: bool = False
+) -> LoopStats:
     emulator = subprocess.Popen(
         [
             sys.executable,
@@ -95,13 +101,19 @@ def run(scene_name: str, script: str, seconds: float, floor: float) -> None:
         uri = emulator.stdout.readline().strip().removeprefix("listening on ")
         scene = load_scene(SCENES / scene_name)
         loop = ServoLoop(open_device(uri, scene), scene)
+        if observe:  # as the app's servo process does: the trial's metrics from every tick
+            sites = scene.anatomy.sites if scene.anatomy is not None else {}
+            points = np.array([s["skin"] for s in sites.values()], dtype=float).reshape(-1, 3)
+            metrics = ContactMetrics(points, list(sites), TOUCH_RADIUS_M)
+            loop.observers.append(lambda tick: metrics.observe(tick.step.t, tick.step))
         stats = loop.run(seconds)
     finally:
         emulator.terminate()
         emulator.wait(10)
     periods = max(stats.ticks - 1, 1)
     stages = ", ".join(f"{k} {v:.1f}" for k, v in stats.stage_us.items())
-    print(f"{scene_name} ({script}), {seconds:g} s at 1 kHz over UDP to {uri}:")
+    watched = ", the trial metrics observed every tick" if observe else ""
+    print(f"{scene_name} ({script}{watched}), {seconds:g} s at 1 kHz over UDP to {uri}:")
     print(
         f"  rate {stats.rate_hz:.2f} Hz ({100 * (stats.rate_hz / 1000 - 1):+.3f}% of 1 kHz; "
         f"target within 1%), jitter p50 {stats.jitter_p50_ms:.4f} ms, p99 "
@@ -115,6 +127,7 @@ def run(scene_name: str, script: str, seconds: float, floor: float) -> None:
     )
     print(f"  link: {stats.link}")
     print(f"  mean time per stage, µs: {stages}")
+    return stats
 
 
 def main() -> None:
@@ -123,7 +136,15 @@ def main() -> None:
     args = parser.parse_args()
     floor = machine_floor(args.seconds)
     run("wall.toml", "push", args.seconds, floor)
-    run("back.toml", "palpate", args.seconds, floor)
+    plain = run("back.toml", "palpate", args.seconds, floor)
+    watched = run("back.toml", "palpate", args.seconds, floor, observe=True)
+    a, b = plain.stage_us["record"], watched.stage_us["record"]
+    print(
+        f"the observer's cost: apply stage's record part {b:.1f} µs per tick with it, {a:.1f} µs "
+        f"without ({b - a:+.1f} µs; the whole tick {sum(watched.stage_us.values()):.1f} against "
+        f"{sum(plain.stage_us.values()):.1f} µs, ratio "
+        f"{sum(watched.stage_us.values()) / sum(plain.stage_us.values()):.2f})"
+    )
 
 
 if __name__ == "__main__":
