@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -290,6 +291,9 @@ class ContactMetrics:
         self.points = np.asarray(points, dtype=float).reshape(-1, 3)
         self.names = list(names)
         self.radius_m = float(radius_m)
+        # floats, not arrays: a servo tick's few comparisons cost less than numpy's calls
+        self._points = [(float(x), float(y), float(z)) for x, y, z in self.points]
+        self._r2 = self.radius_m * self.radius_m
         self.reset()
 
     def reset(self) -> None:
@@ -298,7 +302,7 @@ class ContactMetrics:
         self.peak_n = 0.0
         self.impulse_ns = 0.0
         self.contact_s = 0.0
-        self.touched = np.zeros(len(self.points))
+        self.touched = [0.0] * len(self._points)  # s, per point
         self._last: tuple[float, Vec3] | None = None
 
     def observe(self, t: float, step: HapticStep) -> None:
@@ -319,9 +323,14 @@ class ContactMetrics:
             self.peak_n = max(self.peak_n, f)
             self.impulse_ns += f * dt
             self.contact_s += dt
-            if len(self.points):
-                gap = self.points - np.asarray(step.proxy)
-                self.touched[np.einsum("ij,ij->i", gap, gap) < self.radius_m**2] += dt
+            px, py, pz = step.proxy
+            r2, touched = self._r2, self.touched
+            for i, (sx, sy, sz) in enumerate(self._points):
+                d2 = (sx - px) ** 2
+                if d2 < r2:
+                    d2 += (sy - py) ** 2 + (sz - pz) ** 2
+                    if d2 < r2:
+                        touched[i] += dt
 
     def totals(self) -> ContactTotals:
         """What has been accumulated since the last `reset`."""
@@ -336,7 +345,7 @@ def contact_totals(
     impulse_ns: float,
     contact_s: float,
     names: list[str],
-    touched: np.ndarray,
+    touched: Sequence[float],
 ) -> ContactTotals:
     """`ContactTotals` from accumulated sums (those of `ContactMetrics`, or a servo process's
     published copy of them)."""
