@@ -88,3 +88,38 @@ def test_relative_imports_are_resolved():
     names = list(imports(probe, "from ..app import server\nfrom . import model\n"))
     assert names == ["tchi_web.app", "tchi_web.core.model"]
     assert LAYERS[names[0].split(".")[1]] > layer_of(probe)  # what the layer test would refuse
+
+
+def test_no_module_imports_itself_through_others():
+    """The import graph of the package has no circle (a module reaching itself through the
+    modules it imports, type-only imports and a package's ``__init__`` included)."""
+    modules = {module_name(p): p for p in PACKAGE.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        edges = set()
+        for target in imports(path):  # a module, or a package whose names are imported
+            if target in modules and target not in (name, "tchi_web"):
+                edges.add(target)
+        for node in ast.walk(ast.parse(path.read_text())):  # `from package import module`
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module in modules:
+                subs = {f"{node.module}.{a.name}" for a in node.names}
+                edges |= {sub for sub in subs if sub in modules and sub != name}
+        graph[name] = edges
+    state: dict[str, int] = {}
+    path_: list[str] = []
+
+    def visit(node: str) -> None:
+        state[node] = 1
+        path_.append(node)
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == 1:
+                circle = [*path_[path_.index(nxt) :], nxt]
+                raise AssertionError("import circle: " + " -> ".join(circle))
+            if nxt not in state:
+                visit(nxt)
+        path_.pop()
+        state[node] = 2
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node)

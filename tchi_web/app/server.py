@@ -30,6 +30,7 @@ from tchi_web.app.panels import DEFAULT_PANELS, Panel, Readout, ViewPanel
 from tchi_web.app.station import HISTORY_S, Change, Station
 from tchi_web.app.training import Trainer
 from tchi_web.app.view import SceneView, View
+from tchi_web.core import VecLike
 from tchi_web.devices import Mode
 from tchi_web.training.adaptive import Method
 from tchi_web.training.store import Store
@@ -180,7 +181,7 @@ class TchiApp:
         else:
             self.sync_widgets()
 
-    def set_fingertip(self, position) -> None:
+    def set_fingertip(self, position: VecLike) -> None:
         """Where the simulated user's hand takes the finger, m (the gizmo follows)."""
         self.station.set_fingertip(position)
         if self.view.target is not None:
