@@ -322,8 +322,12 @@ def test_a_lossy_corrupting_link_is_survived_and_counted(emulator):
 def test_emulator_killed_mid_run_drops_to_t_min_and_exits_3(emulator, tmp_path):
     emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL, "--script", "push")
     rec = tmp_path / "lost.tchi"
-    run = tchi("run", "--device", emu.uri, "--scene", WALL, "--duration", "10", "--out", str(rec))
-    time.sleep(2.0)
+    run = tchi("run", "--device", emu.uri, "--scene", WALL, "--duration", "60", "--out", str(rec))
+    deadline = time.monotonic() + 60.0  # the run's start-up: seconds on a busy machine
+    while time.monotonic() < deadline:  # until the loop drives the device (rows on disk)
+        if rec.exists() and rec.stat().st_size > 1000 * ROW_DTYPE.itemsize:
+            break
+        time.sleep(0.01)
     emu.proc.kill()
     killed = time.monotonic()
     rc, _, err = finish(run)
@@ -356,8 +360,15 @@ def test_host_killed_mid_run_trips_the_emulator_watchdog(emulator):
         "--monitor",
         f"udp://127.0.0.1:{port}",
     )
-    host = tchi("run", "--device", emu.uri, "--scene", WALL, "--duration", "10")
-    time.sleep(1.5)
+    host = tchi("run", "--device", emu.uri, "--scene", WALL, "--duration", "60")
+    deadline = time.monotonic() + 60.0  # the host's start-up: seconds on a busy machine
+    while time.monotonic() < deadline:  # until the host has enabled the device and drives it
+        try:
+            if Sample.unpack(decode(monitor.recv(2048)).payload).status & Status.ENABLED:
+                break
+        except TimeoutError:
+            continue
+    time.sleep(0.2)  # commands flowing for a while: the host is in its loop
     host.kill()
     host.wait()
     samples = []
