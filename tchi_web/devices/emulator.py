@@ -130,7 +130,8 @@ class DeviceEmulator:
         now = time.monotonic()
         for frame in self.transport.receive():
             self._handle(frame, now)
-        if self.enabled and now - self.last_command > self.watchdog_s:
+        age_us = int(1e6 * (now - self.last_command))  # judged as reported: whole µs
+        if self.enabled and age_us > round(self.watchdog_s * 1e6):
             self.enabled, self.saturated = False, False
             self.faults |= Fault.WATCHDOG
             self.physics.set_tensions([self.limits.t_min] * 3)
@@ -141,7 +142,7 @@ class DeviceEmulator:
         sample = Sample(
             self.physics.counts,
             tuple(self.physics.applied.tolist()),
-            int(1e6 * (now - self.last_command)),
+            age_us,
             status,
             self.faults,
         )
