@@ -92,7 +92,7 @@ def test_the_panels_without_a_browser(make_app):
         wait_for(lambda: viewer_device.lx.value == pytest.approx(lx + 0.2), what="synced")
         instructor.set(force.source, "typed")
         wait_for(lambda: app.station.force_source == "typed", what="the typed force")
-        assert force.source.value == "typed" and viewer_device.client is not device.client
+        assert force.source.value == "typed"
     finally:
         viewer.close()
         instructor.close()

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
+import time
 from collections.abc import Callable
 from typing import Any, NoReturn
 
@@ -82,8 +84,6 @@ class StopSignal:
     """`wait` looks at the flag this often, s: a signal stops a server within it."""
 
     def __init__(self) -> None:
-        import signal
-
         self.signalled = False
 
         def handler(signum: int, frame: Any) -> None:
@@ -94,8 +94,6 @@ class StopSignal:
 
     def wait(self, timeout: float | None = None) -> bool:
         """Until a signal came or ``timeout`` (s) passed; whether a signal came."""
-        import time
-
         deadline = None if timeout is None else time.monotonic() + timeout
         while not self.signalled:
             left = (

@@ -288,11 +288,12 @@ class ContactMetrics:
     """
 
     def __init__(self, points: np.ndarray, names: list[str], radius_m: float):
-        self.points = np.asarray(points, dtype=float).reshape(-1, 3)
         self.names = list(names)
         self.radius_m = float(radius_m)
         # floats, not arrays: a servo tick's few comparisons cost less than numpy's calls
-        self._points = [(float(x), float(y), float(z)) for x, y, z in self.points]
+        self._points = [
+            (float(x), float(y), float(z)) for x, y, z in np.asarray(points, float).reshape(-1, 3)
+        ]
         self._r2 = self.radius_m * self.radius_m
         self.reset()
 
