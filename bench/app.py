@@ -15,8 +15,10 @@ and periods over 2 ms over ``--seconds`` in three phases, after measuring the ma
    message when chromium or playwright is missing.
 
 It prints the loop figures of each phase, their ratio to the baseline, and the update rates.
+``--lighting plain`` serves the view lit for computers without a GPU (no environment map):
+compare the page's frames per second with the default's.
 
-Run: python bench/app.py [--seconds 20] [--clients 10]
+Run: python bench/app.py [--seconds 20] [--clients 10] [--lighting image|plain]
 """
 
 from __future__ import annotations
@@ -38,16 +40,21 @@ from conftest import CHROMIUM_FLAGS
 from guiclient import decode_frame
 
 from tchi_web.app.server import TchiApp
+from tchi_web.app.view import LIGHTINGS, Lighting
 from tchi_web.app.viewer import free_port
 from tchi_web.haptics.scene import SCENES
 
 
-def start_app() -> tuple[TchiApp, int]:
+def start_app(lighting: Lighting = "image") -> tuple[TchiApp, int]:
     """The app as ``tchi-web serve`` runs it (the back, the simulated student palpating), on a
     free port of 127.0.0.1, started and given 2 s to settle: (app, port)."""
     port = free_port()
     app = TchiApp(
-        SCENES / "back.toml", device="sim?script=palpate", port=port, instructor_token="bench"
+        SCENES / "back.toml",
+        device="sim?script=palpate",
+        port=port,
+        instructor_token="bench",
+        lighting=lighting,
     )
     app.start()
     time.sleep(2.0)
@@ -151,9 +158,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="length of each phase, s")
     parser.add_argument("--clients", type=int, default=10, help="clients in the second phase")
+    parser.add_argument("--lighting", choices=LIGHTINGS, default="image", help="the view's light")
     args = parser.parse_args()
     floor = machine_floor(args.seconds)
-    app, port = start_app()
+    app, port = start_app(args.lighting)
     try:
         alone = loop_figures(app, args.seconds)
         parent, child = multiprocessing.Pipe()
@@ -170,7 +178,8 @@ def main() -> None:
     finally:
         app.stop()
     print(
-        f"app on {app.station.scene.title}, simulated fingertip palpating; loop targets: rate "
+        f"app on {app.station.scene.title} (lighting {app.lighting}), simulated fingertip "
+        "palpating; loop targets: rate "
         "within 1% of 1 kHz, under 0.1% of periods over 2 ms"
     )
     phases = [("0 clients", alone), (f"{args.clients} clients", crowded)]

@@ -13,12 +13,11 @@ import pytest
 from conftest import ROOT
 from playwright import sync_api as playwright
 from webpage import (
-    SHOTS,
+    drag_target,
     free_port,
     input_for,
     node_position,
     open_page,
-    settled_screenshot,
     unlock,
     wait_for,
 )
@@ -51,28 +50,6 @@ def test_page_connects_and_shows_every_node(browser, app):
     labels = [f"/tchi/base/B{i}" for i in (1, 2, 3)]
     assert all(label in names for label in labels)
     assert node_position(page, "/tchi/base/B1") == pytest.approx([-1.2, 0.0, 0.0])
-    page.close()
-
-
-def canvas_pixels(page, path):
-    """The settled 3D view, left of the GUI panel."""
-    return settled_screenshot(page, path)[:, :860]
-
-
-def test_screenshot_is_not_blank_and_shows_the_cables(browser, app):
-    SHOTS.mkdir(parents=True, exist_ok=True)
-    page = open_page(browser, app.url, sharp=True)
-    with_cables = canvas_pixels(page, SHOTS / "app_back.png")
-    background = np.array([255, 255, 255])
-    drawn = np.any(np.abs(with_cables - background) > 30, axis=2).mean()
-    assert drawn > 0.015, f"only {drawn:.1%} of the view is drawn"
-    app.view.cables.visible = False
-    try:
-        without = canvas_pixels(page, SHOTS / "app_back_no_cables.png")
-    finally:
-        app.view.cables.visible = True
-    changed = np.any(np.abs(with_cables - without) > 40, axis=2).sum()
-    assert changed > 300, f"hiding /tchi/cables changed only {changed} pixels"
     page.close()
 
 
@@ -118,15 +95,6 @@ def test_two_pages_see_the_same_fingertip(browser, app):
     b.close()
 
 
-def drag_target(page, position):
-    """What the page sends when /tchi/target's gizmo is dragged to ``position`` (m)."""
-    page.evaluate(
-        "p => window.__viserMutable.sendMessage({type: 'TransformControlsUpdateMessage',"
-        " name: '/tchi/target', wxyz: [1, 0, 0, 0], position: p, owner: ''})",
-        list(position),
-    )
-
-
 def test_dragging_the_hand_moves_the_finger_for_instructors_only(browser, app):
     mark = app.station.scene.anatomy.landmarks["T9"]
     goal = np.array(mark["skin"]) + 0.05 * np.array(mark["normal"])
@@ -147,49 +115,6 @@ def test_dragging_the_hand_moves_the_finger_for_instructors_only(browser, app):
         what="the simulated finger following the hand",
     )
     instructor.close()
-
-
-def test_by_default_the_simulated_student_palpates_and_an_instructor_can_take_over(
-    browser, make_app
-):
-    """The README's first command shows live forces: on the back the default device is the
-    scripted palpation session; a drag takes the hand, "Resume" gives it back."""
-    live = make_app("back.toml", start=False)
-    assert live.station.device == "sim?script=palpate"
-    live.start()
-    wait_for(lambda: live.station.loop.state is not None, what="the loop's first state")
-    seen = []
-    deadline = time.monotonic() + 2.5  # s: a press, then the move to the next site
-    while time.monotonic() < deadline:
-        st = live.station.loop.state
-        seen.append((st.step.position, st.step.in_contact, np.linalg.norm(st.step.rendered)))
-        time.sleep(0.05)
-    travel = np.ptp(np.array([s[0] for s in seen]), axis=0).max()
-    assert travel > 0.01  # the finger moves between sites
-    assert any(touch and force > 0.5 for _, touch, force in seen)  # and presses the skin
-    page = open_page(browser, live.url)
-    page.get_by_text("simulated student").wait_for(timeout=90000)
-    SHOTS.mkdir(parents=True, exist_ok=True)
-    page.wait_for_timeout(1500)  # the client fades the scene in (a picture for the docs)
-    page.screenshot(path=str(SHOTS / "app_live.png"), timeout=90000)
-    unlock(page)
-    mark = live.station.scene.anatomy.landmarks["T9"]
-    goal = np.array(mark["skin"]) + 0.05 * np.array(mark["normal"])
-    drag_target(page, goal)
-    wait_for(
-        lambda: np.linalg.norm(np.array(live.station.loop.state.step.position) - goal) < 0.003,
-        what="the finger held at the dragged point",
-    )
-    time.sleep(1.0)
-    assert (
-        np.linalg.norm(np.array(live.station.loop.state.step.position) - goal) < 0.003
-    )  # it stays
-    page.get_by_role("button", name="Resume the scripted session").click(timeout=90000)
-    wait_for(
-        lambda: np.linalg.norm(np.array(live.station.loop.state.step.position) - goal) > 0.02,
-        what="the script taking the hand again",
-    )
-    page.close()
 
 
 def test_a_viewer_without_the_token_cannot_change_parameters(browser, app):

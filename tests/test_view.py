@@ -50,7 +50,8 @@ def screenshot(page, name: str) -> np.ndarray:
     return settled_screenshot(page, SHOTS / name, columns=CANVAS)
 
 
-# The paper example's tests come first: the back's app (a module fixture) starts after them, so
+# One app at a time: the paper example's tests come first, then the back's picture (an app of
+# its own, lit as a user's), then the tests of the shared back app (`back_app`, lit plain), so
 # that no two servo loops share the machine with the browser.
 
 
@@ -72,7 +73,7 @@ def test_each_paper_example_opens_on_the_device_view(k, make_app):
 
 
 def test_the_base_is_drawn_where_the_device_view_puts_it(browser, make_app):
-    app = make_app("paper_example_2.toml")
+    app = make_app("paper_example_2.toml", lighting="image")
     pose = camera_pose("Device", app.station.scene, np.asarray(app.station.scene.start))
     page = open_page(browser, app.url, sharp=True)
     image = screenshot(page, "default_paper_example_2.png")
@@ -86,8 +87,10 @@ def test_the_base_is_drawn_where_the_device_view_puts_it(browser, make_app):
     page.close()
 
 
-def test_the_back_at_its_default_view(browser, back_app):
-    app = back_app
+def test_the_back_at_its_default_view(browser, make_app):
+    """The picture a newcomer gets (the default lighting): not blank, the back, the thimble, a
+    force's arrow, the legend and the three cables."""
+    app = make_app("back.toml", device="sim", lighting="image")
     pose = camera_pose(
         app.view.default_view, app.station.scene, np.asarray(app.station.scene.start)
     )
@@ -108,6 +111,8 @@ def test_the_back_at_its_default_view(browser, back_app):
     page = open_page(browser, app.url, sharp=True)
     image = screenshot(page, "default_back.png")
     canvas = image[:, :CANVAS]
+    drawn = np.any(np.abs(canvas - 255) > 30, axis=2).mean()
+    assert drawn > 0.015, f"only {drawn:.1%} of the view is drawn"
     # The back: skin-coloured pixels (warm, red over green over blue) fill over 15% of the view.
     r, g, b = canvas[..., 0], canvas[..., 1], canvas[..., 2]
     skin = (r > 120) & (r - b > 35) & (r > g) & (g > b)
@@ -139,6 +144,7 @@ def test_the_back_at_its_default_view(browser, back_app):
     finally:
         app.view.cables.visible = True
     changed = np.any(np.abs(image - without) > 40, axis=2)
+    assert changed[:, :CANVAS].sum() > 300, "hiding /tchi/cables changed too few pixels"
     ys, xs = np.mgrid[0:H, 0:W]
     for base in app.station.scene.geometry.base_points:
         widths = []
@@ -148,7 +154,6 @@ def test_the_back_at_its_default_view(browser, back_app):
                 widths.append(int(np.sum(changed & ((xs - x) ** 2 + (ys - y) ** 2 <= 16))))
         assert len(widths) >= 4 and np.median(widths) >= CABLE_PX, (base, widths)
     page.close()
-    app.view.show_labels(True)
 
 
 def test_plots_have_a_time_axis_in_seconds(browser, back_app):
@@ -170,14 +175,17 @@ def test_plots_have_a_time_axis_in_seconds(browser, back_app):
 
 def test_the_view_buttons_frame_each_browser(browser, back_app):
     """A preset button puts that browser's camera exactly where `camera_pose` says."""
+    earlier = set(back_app.server.get_clients())  # pages of earlier tests may linger
     page = open_page(browser, back_app.url, sharp=True)
     try:
-        before = set(back_app.server.get_clients())
+        ours = wait_for(
+            lambda: [c for k, c in back_app.server.get_clients().items() if k not in earlier],
+            what="this page's client",
+        )[0]
         page.get_by_role("button", name="Top", exact=True).click(timeout=60000)
         fingertip = None
         for _ in range(100):
-            clients = [c for k, c in back_app.server.get_clients().items() if k in before]
-            camera = clients[-1].camera
+            camera = ours.camera
             display = back_app.station.display
             fingertip = np.asarray(display.position if display else back_app.station.scene.start)
             want = camera_pose("Top", back_app.station.scene, fingertip)

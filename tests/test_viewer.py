@@ -319,6 +319,7 @@ def viewer(palpation, tmp_path_factory):
         recordings=tmp_path_factory.mktemp("empty"),
         port=free_port(),
         instructor_token=TOKEN,
+        lighting="plain",  # as `webpage.app_on`: no test reads this page's pixels
     )
     yield v
     v.stop()

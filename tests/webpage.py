@@ -54,16 +54,22 @@ _PACED_FRAMES = """
 """.replace("FRAME_RATE_HZ", str(FRAME_RATE_HZ))
 
 
-__all__ = ["SHOTS", "TOKEN", "app_on", "free_port", "open_page", "wait_for"]
+__all__ = ["SHOTS", "TOKEN", "app_on", "drag_target", "free_port", "open_page", "wait_for"]
 
 
 def app_on(scene, **options):
     """A `TchiApp` (not started) on ``scene`` (a bundled scene's name or a path), on a free
-    port of 127.0.0.1 and the tests' instructor token: the one way the tests build an app."""
+    port of 127.0.0.1 and the tests' instructor token: the one way the tests build an app.
+
+    Lit "plain" unless told otherwise: the pages draw with software WebGL, where the environment
+    map costs seconds of a core at every page load; the tests that judge the picture a user
+    sees ask for the default, ``lighting="image"``.
+    """
     from tchi_web.app.server import TchiApp
     from tchi_web.haptics import SCENES
 
     options.setdefault("port", free_port())
+    options.setdefault("lighting", "plain")
     options.setdefault("instructor_token", TOKEN)
     return TchiApp(SCENES / scene if isinstance(scene, str) else scene, **options)
 
@@ -140,3 +146,12 @@ def unlock(page):
     input_for(page, "Instructor token").fill(TOKEN, timeout=120000)
     page.get_by_role("button", name="Unlock instructor controls").click(timeout=120000)
     page.get_by_text("Instructor: controls unlocked.").wait_for(timeout=120000)
+
+
+def drag_target(page, position):
+    """What the page sends when /tchi/target's gizmo is dragged to ``position`` (m)."""
+    page.evaluate(
+        "p => window.__viserMutable.sendMessage({type: 'TransformControlsUpdateMessage',"
+        " name: '/tchi/target', wxyz: [1, 0, 0, 0], position: p, owner: ''})",
+        list(position),
+    )

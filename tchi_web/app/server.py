@@ -29,7 +29,7 @@ import viser
 from tchi_web.app.panels import DEFAULT_PANELS, Panel, Readout, ViewPanel
 from tchi_web.app.station import HISTORY_S, Change, Station
 from tchi_web.app.training import Trainer
-from tchi_web.app.view import SceneView, View
+from tchi_web.app.view import Lighting, SceneView, View, check_lighting
 from tchi_web.core import VecLike
 from tchi_web.devices import Mode
 from tchi_web.training.adaptive import Method
@@ -62,6 +62,7 @@ class TchiApp:
             ``method`` ("staircase" or "quest").
         record: record the session from the start into ``recordings`` (default
             `recordings_dir`); the instructor can stop and restart it.
+        lighting: how the 3D view is lit (`Lighting`: "plain" for computers without a GPU).
     """
 
     def __init__(
@@ -79,7 +80,9 @@ class TchiApp:
         method: Method = "staircase",
         record: bool = True,
         recordings: str | Path | None = None,
+        lighting: Lighting = "image",
     ):
+        check_lighting(lighting)  # before anything starts
         self.station = Station(
             scene_path,
             device=device,
@@ -90,6 +93,7 @@ class TchiApp:
             history_rows=int(HISTORY_S * update_hz),
         )
         self.update_hz = update_hz
+        self.lighting: Lighting = lighting
         self.viewer: RecordingViewer | None = None  # started by the Sessions panel
         self.published = 0
         self.panel_classes = tuple(panels)
@@ -98,7 +102,11 @@ class TchiApp:
         self.server.gui.configure_theme(titlebar_content=None, control_width="large")
         st = self.station
         self.view = SceneView(
-            self.server, st.scene, draggable=st.simulated, show_force_set=st.show_force_set
+            self.server,
+            st.scene,
+            draggable=st.simulated,
+            show_force_set=st.show_force_set,
+            lighting=lighting,
         )
         if self.view.target is not None:
             self.view.target.on_update(self._target_moved)
@@ -159,6 +167,7 @@ class TchiApp:
                     host=self.server.get_host(),
                     port=self.server.get_port() + 1,
                     instructor_token=self.station.token,
+                    lighting=self.lighting,
                 )
             else:
                 self.viewer.open(path)

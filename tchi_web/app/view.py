@@ -28,10 +28,21 @@ import numpy as np
 import viser
 
 from tchi_web.app.station import Display
-from tchi_web.core import Geometry, TensionLimits
+from tchi_web.core import Geometry, ParameterError, TensionLimits
 from tchi_web.haptics.scene import Scene
 
-__all__ = ["ARROW_M_PER_N", "VIEWS", "CameraPose", "Display", "SceneView", "View", "camera_pose"]
+__all__ = [
+    "ARROW_M_PER_N",
+    "LIGHTINGS",
+    "VIEWS",
+    "CameraPose",
+    "Display",
+    "Lighting",
+    "SceneView",
+    "View",
+    "camera_pose",
+    "check_lighting",
+]
 
 ARROW_M_PER_N = 0.06
 """On the back, forces are drawn 6 cm per newton by default (the arrow-scale control changes it):
@@ -58,6 +69,20 @@ PANEL_PX = 400
 """Width of the GUI panel over the right of the canvas, px: views frame their subject left of it."""
 VIEWS = ("Student", "Device", "Top", "Close-up")
 View = Literal["Student", "Device", "Top", "Close-up"]
+Lighting = Literal["image", "plain"]
+"""How the 3D view is lit: ``"image"`` adds image-based light (viser's environment map, soft
+and even) to the raking light; ``"plain"`` keeps the lights only, for computers without a GPU:
+a browser drawing with software WebGL spends seconds of a core on the environment map at every
+page load, and a third of its drawing time after."""
+LIGHTINGS: tuple[Lighting, ...] = ("image", "plain")
+
+
+def check_lighting(lighting: str) -> Lighting:
+    """``lighting`` if it is one of `LIGHTINGS`, else a `ParameterError` naming it."""
+    if lighting not in LIGHTINGS:
+        raise ParameterError(f"lighting must be one of {', '.join(LIGHTINGS)}, got {lighting!r}")
+    return lighting  # type: ignore[return-value]
+
 
 BLUE = (30, 70, 200)
 ORANGE = (255, 140, 0)
@@ -211,9 +236,12 @@ class SceneView:
         *,
         draggable: bool,
         show_force_set: bool = True,
+        lighting: Lighting = "image",
     ):
         """Draw into ``server``'s shared scene, or into one browser's own (a `ClientHandle`:
-        the session viewer, where each browser plays its own recording)."""
+        the session viewer, where each browser plays its own recording), lit as ``lighting``
+        says (`Lighting`)."""
+        check_lighting(lighting)
         self.arrow_m_per_n = ARROW_M_PER_N if scene.anatomy is not None else DEMO_ARROW_M_PER_N
         self.default_view: View = "Student" if scene.anatomy is not None else "Device"
         self.server = server
@@ -235,7 +263,10 @@ class SceneView:
         camera.fov = pose.fov
         # Soft ambient light, and a light raking across the back from the head's side so that
         # the relief of the skin (muscles, scapulae, the spinal groove) shows.
-        api.configure_environment_map(environment_intensity=0.35)
+        if lighting == "image":
+            api.configure_environment_map(environment_intensity=0.35)
+        else:
+            api.configure_environment_map(hdri=None)
         head = _unit(scene.geometry.base_points[0] - scene.geometry.base_points[2])
         api.add_light_directional(
             "/lights/raking",

@@ -46,7 +46,7 @@ import viser
 import viser.uplot
 
 from tchi_web.app.panels import PLOT_COLOURS, verdict_text
-from tchi_web.app.view import Display, SceneView, camera_pose
+from tchi_web.app.view import Display, Lighting, SceneView, camera_pose, check_lighting
 from tchi_web.core import Geometry, TchiError, TensionLimits, check_force
 from tchi_web.devices.recording import (
     LAYERS,
@@ -336,7 +336,9 @@ class ClientPlayer:
     # ---------------------------------------------------------------- build
     def _build(self) -> None:
         s, client = self.review, self.client
-        self.view = SceneView(client, s.scene, draggable=False, show_force_set=False)
+        self.view = SceneView(
+            client, s.scene, draggable=False, show_force_set=False, lighting=self.viewer.lighting
+        )
         self.view.update(s.display(0))  # the first frame goes out before the events are found
         api = client.scene
         self.compare_tip = api.add_icosphere(
@@ -676,6 +678,7 @@ class RecordingViewer:
             `recordings_dir`).
         host, port: where to serve (127.0.0.1 unless told otherwise).
         instructor_token: the token that allows deleting recordings (random if None).
+        lighting: how the 3D view is lit (`Lighting`: "plain" for computers without a GPU).
 
     Raises:
         RecordingError: a file given is not a readable recording.
@@ -689,7 +692,10 @@ class RecordingViewer:
         host: str = "127.0.0.1",
         port: int = 8081,
         instructor_token: str | None = None,
+        lighting: Lighting = "image",
     ):
+        check_lighting(lighting)  # before anything starts
+        self.lighting: Lighting = lighting
         self.folder = Path(recordings) if recordings is not None else recordings_dir()
         self.token = instructor_token or secrets.token_urlsafe(9)
         self.lock = threading.RLock()

@@ -71,6 +71,13 @@ def server_arguments(p: argparse.ArgumentParser, port: int = 8080, *, mode: bool
         default=None,
         help="token that unlocks the instructor role (default: random, printed)",
     )
+    p.add_argument(
+        "--lighting",
+        choices=("image", "plain"),
+        default="image",
+        help="how the 3D view is lit (default image; plain for computers without a GPU, whose "
+        "browsers draw with software WebGL)",
+    )
     if mode:
         mode_argument(p)
 

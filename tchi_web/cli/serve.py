@@ -56,6 +56,7 @@ def serve_app(
             mode=args.mode,
             record=not args.no_record,
             recordings=args.recordings,
+            lighting=args.lighting,
             panels=panels,
             **options,
         ),

@@ -34,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
             host=args.host,
             port=args.port,
             instructor_token=args.instructor_token,
+            lighting=args.lighting,
         ),
     )
     for path in viewer.paths:
