@@ -179,3 +179,23 @@ def postgres_url():
     finally:
         run(str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "-w", "stop")
         shutil.rmtree(folder, ignore_errors=True)
+
+
+@pytest.fixture
+def emulator():
+    """``emulator(*args)`` starts ``tchi-web emulate`` (a `processes.Emulator`), killed after
+    the test if still running."""
+    started = []
+
+    def start(*args):
+        from processes import Emulator
+
+        e = Emulator(*args)
+        started.append(e)
+        return e
+
+    yield start
+    for e in started:
+        if e.proc.poll() is None:
+            e.proc.kill()
+            e.proc.wait()

@@ -191,6 +191,19 @@ def test_serve_bad_arguments(cli):
     assert run.rc == 2 and "--port" in run.err and len(run.err.strip().splitlines()) == 1
     run = cli("serve", "--scene", "nope.toml")
     assert run.rc == 2 and "no such scene file" in run.err
+    run = cli("serve", "--lighting", "dim")
+    assert run.rc == 2 and "--lighting" in run.err and len(run.err.strip().splitlines()) == 1
+
+
+def test_the_lighting_is_checked_before_anything_starts():
+    from tchi_web.app.server import TchiApp
+    from tchi_web.app.view import LIGHTINGS
+    from tchi_web.core import ParameterError
+    from tchi_web.haptics import SCENES
+
+    assert LIGHTINGS == ("image", "plain")  # the choices `--lighting` offers
+    with pytest.raises(ParameterError, match="lighting must be one of image, plain, got 'dim'"):
+        TchiApp(SCENES / "wall.toml", device="sim", port=free_port(), lighting="dim")
 
 
 def test_a_departed_instructor_is_forgotten(browser, app):

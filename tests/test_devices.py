@@ -5,7 +5,6 @@ import os
 import random
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -15,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import ROOT
+from processes import finish, last_json, tchi
 
 from tchi_web import Geometry, statics_jacobian
 from tchi_web.devices import (
@@ -102,62 +102,6 @@ def test_sequence_tracker_counts_loss_duplicates_and_reordering():
 
 
 # ----------------------------------------------------------------------------- processes
-
-
-def tchi(*args, **kwargs):
-    return subprocess.Popen(
-        [sys.executable, "-m", "tchi_web", *args],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        **kwargs,
-    )
-
-
-class Emulator:
-    def __init__(self, *args):
-        self.proc = tchi("emulate", *args)
-        line = self.proc.stdout.readline().strip()
-        assert line.startswith("listening on "), line + self.proc.stderr.read()
-        self.uri = line.removeprefix("listening on ")
-
-    @property
-    def port(self) -> int:
-        return int(self.uri.rsplit(":", 1)[1])
-
-    def stop(self) -> str:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        out, _ = self.proc.communicate(timeout=10)
-        return out
-
-
-@pytest.fixture
-def emulator():
-    started = []
-
-    def start(*args):
-        e = Emulator(*args)
-        started.append(e)
-        return e
-
-    yield start
-    for e in started:
-        if e.proc.poll() is None:
-            e.proc.kill()
-            e.proc.wait()
-
-
-def finish(proc, timeout=30):
-    out, err = proc.communicate(timeout=timeout)
-    return proc.returncode, out, err
-
-
-def last_json(out):
-    import json
-
-    return json.loads(out.strip().splitlines()[-1])
 
 
 def test_a_frame_that_arrives_while_the_host_is_held_up_is_not_late_forever():
@@ -252,9 +196,22 @@ def test_driver_against_the_emulator_over_a_pty(emulator):
 
 
 class LossyRelay(threading.Thread):
-    """UDP relay host <-> emulator: drops 20%, delays some (reordering), flips bits in some."""
+    """UDP relay host <-> emulator: drops a share of the datagrams, flips a bit in some, sends
+    some twice (duplicates) and holds some back until after the next one (reordering); with
+    ``burst`` (every, length), it also drops ``length`` samples in a row after every ``every``
+    from the device (a host hiccup: a short gap of stale samples)."""
 
-    def __init__(self, target_port: int):
+    def __init__(
+        self,
+        target_port: int,
+        *,
+        drop: float = 0.20,
+        flip: float = 0.05,
+        duplicate: float = 0.0,
+        reorder: float = 0.05,
+        burst: tuple[int, int] | None = None,
+        seed: int = 7,
+    ):
         super().__init__(daemon=True)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
@@ -262,12 +219,16 @@ class LossyRelay(threading.Thread):
         self.port = self.sock.getsockname()[1]
         self.device = ("127.0.0.1", target_port)
         self.host = None
-        self.rng = random.Random(7)
+        self.rng = random.Random(seed)
+        self.shares = (drop, drop + flip, 1.0 - reorder - duplicate, 1.0 - reorder)
+        self.burst = burst
+        self.from_device = 0
         self.held = []
         self.stop = threading.Event()
-        self.counts = {"dropped": 0, "flipped": 0, "delayed": 0}
+        self.counts = {"dropped": 0, "flipped": 0, "delayed": 0, "duplicated": 0, "bursts": 0}
 
     def run(self):
+        dropped, flipped, duplicated, delayed = self.shares
         while not self.stop.is_set():
             try:
                 data, sender = self.sock.recvfrom(2048)
@@ -276,19 +237,28 @@ class LossyRelay(threading.Thread):
             if sender != self.device:
                 self.host = sender
             to = self.device if sender != self.device else self.host
+            if sender == self.device and self.burst is not None:
+                every, length = self.burst
+                self.from_device += 1
+                if self.from_device % every < length:
+                    self.counts["bursts"] += self.from_device % every == 0
+                    continue
             r = self.rng.random()
-            if r < 0.20:
+            if r < dropped:
                 self.counts["dropped"] += 1
                 continue
-            if r < 0.25:
+            if r < flipped:
                 data = bytearray(data)
                 data[self.rng.randrange(len(data))] ^= 1 << self.rng.randrange(8)
                 self.counts["flipped"] += 1
-            if r > 0.95:
+            if r > delayed:
                 self.held.append((data, to))  # sent after the next one: reordered
                 self.counts["delayed"] += 1
                 continue
             self.sock.sendto(bytes(data), to)
+            if duplicated < r <= delayed:
+                self.sock.sendto(bytes(data), to)
+                self.counts["duplicated"] += 1
             while self.held:
                 self.sock.sendto(*self.held.pop())
 
@@ -316,6 +286,45 @@ def test_a_lossy_corrupting_link_is_survived_and_counted(emulator):
     assert link["lost"] > 100 and link["corrupt"] > 10 and link["reordered"] > 10
     assert link["received"] > 1000
     assert relay.counts["dropped"] > 500
+
+
+@pytest.mark.slow
+def test_a_short_gap_is_not_a_fault(emulator, tmp_path):
+    """On a link losing 10% of the datagrams (2% corrupt, 2% twice, 3% reordered) and, every
+    0.2 s, four samples in a row (a host hiccup), the force comes back after each short gap
+    within a few ticks: at most 5% of the commands after the first rise sit at t_min (when
+    every stale sample restarted the 0.5 s ramp-in, which waits for the pressing finger's force
+    to fall under 1 N, most of them did), and every tension stays inside the limits."""
+    emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL, "--script", "push")
+    relay = LossyRelay(emu.port, drop=0.10, flip=0.02, duplicate=0.02, reorder=0.03, burst=(200, 4))
+    relay.start()
+    rec = tmp_path / "lossy.tchi"
+    rc, stdout, err = finish(
+        tchi(
+            "run",
+            "--device",
+            f"udp://127.0.0.1:{relay.port}",
+            "--scene",
+            WALL,
+            "--duration",
+            "3",
+            "--out",
+            str(rec),
+            "--json",
+        )
+    )
+    relay.stop.set()
+    assert rc == 0, err
+    stats = last_json(stdout)
+    assert stats["link"]["lost"] > 100 and relay.counts["bursts"] >= 10
+    assert stats["bridged"] >= 5
+    data = read_recording(rec).data
+    limits = load_scene(WALL).limits
+    tensions = np.stack([data["t1"], data["t2"], data["t3"]], axis=1)
+    assert tensions.min() >= limits.t_min and tensions.max() <= limits.t_max
+    rise = np.flatnonzero(tensions.max(axis=1) > limits.t_min + 0.05)[0]
+    at_t_min = np.all(tensions[rise:] == limits.t_min, axis=1).mean()
+    assert at_t_min <= 0.05, f"{at_t_min:.1%} of the commands after the first rise at t_min"
 
 
 @pytest.mark.slow

@@ -326,3 +326,55 @@ def test_the_document_s_worked_examples_decode_to_what_it_says():
     info = DeviceInfo.unpack(frames[5].payload)
     assert info.firmware == "tchi-fw posix-udp" and info.counts_per_turn == 2000
     assert info.watchdog_us == 20_000 and info.directions == (1, 1, 1)
+
+
+def test_serve_drives_the_device_with_its_own_record_and_an_edit_keeps_its_cap(firmware, make_app):
+    """The C firmware reports a 12 mm pulley and other home lengths: the app's Device panel
+    and the recording's header give the device's values (t_max 28.2 mN·m x 5.9 / 12 mm =
+    13.865 N, not the 10 mm default's 16.638 N), and an edit cannot raise t_max past it nor
+    change the pulley the device reports."""
+    from guiclient import GuiClient, panel_of
+    from webpage import TOKEN, wait_for
+
+    from tchi_web.app.panels import DevicePanel, RolePanel
+
+    d = subprocess.Popen(
+        [firmware, "--listen", "127.0.0.1:0",
+         *firmware_args(WALL, "--home", "0.45,0.62,1.01", "--radius", "0.012")],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    uri = d.stdout.readline().strip().removeprefix("listening on ")
+    cap = 0.0282 * 5.9 / f32(0.012)
+    client = None
+    try:
+        app = make_app(WALL, device=uri)
+        hw, lim = app.station.scene.hardware, app.station.scene.limits
+        assert hw.pulley_radius_m == f32(0.012) and lim.t_max == pytest.approx(cap, rel=1e-6)
+        assert hw.home_lengths_m == pytest.approx((0.45, 0.62, 1.01), abs=1e-6)
+        path = app.station.recording
+        wait_for(lambda: path.exists() and path.stat().st_size > 0, what="the recording's header")
+        meta = read_recording(path).meta
+        assert meta["hardware"]["pulley_radius_m"] == f32(0.012)
+        assert meta["limits"]["t_max"] == pytest.approx(cap, rel=1e-6)
+        assert meta["device_info"]["firmware"] == "tchi-fw posix-udp"
+        client = GuiClient(app.url)
+        device, role = panel_of(app, DevicePanel, set()), panel_of(app, RolePanel, set())
+        assert device.pulley.value == pytest.approx(0.012)
+        assert device.t_max.value == pytest.approx(cap, abs=1e-3)
+        client.set(role.token, TOKEN)
+        wait_for(lambda: role.token.value == TOKEN, what="the token typed")
+        client.click(role.unlock)
+        wait_for(lambda: app.is_instructor(device.client), what="the role unlocked")
+        client.set(device.t_max, 16.0)  # then a smaller pulley: t_max 27.7 N if it were taken
+        client.set(device.pulley, 0.006)
+        wait_for(lambda: client.seen("keeps pulley_radius_m"), what="the device's answer")
+        assert app.station.scene.hardware.pulley_radius_m == f32(0.012)
+        assert app.station.scene.limits.t_max == pytest.approx(cap, rel=1e-6)
+        effective = wait_for(lambda: app.station.loop.refresh(), what="the effective settings")
+        assert effective.hardware.pulley_radius_m == f32(0.012)
+        assert effective.limits.t_max <= cap + 1e-6
+    finally:
+        if client is not None:
+            client.close()
+        d.send_signal(signal.SIGTERM)
+        d.communicate(timeout=10)

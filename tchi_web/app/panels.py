@@ -321,7 +321,9 @@ class DevicePanel(Panel):
             if event.target in (self.lx, self.lz):
                 self.station.set_geometry(self.lx.value, self.lz.value)
             else:
-                self.station.set_limits(self.t_min.value, self.t_max.value, self.pulley.value)
+                why = self.station.set_limits(self.t_min.value, self.t_max.value, self.pulley.value)
+                if why:
+                    self.client.add_notification("Device", why, color="yellow")
         except ValueError as exc:  # a TensionLimits or Geometry that cannot be
             self.client.add_notification("Invalid value", str(exc), color="red")
         self.host.sync_widgets()

@@ -131,11 +131,12 @@ class TchiApp:
         """The station's lock: it also guards the 3D scene."""
         return self.station.lock
 
-    def start(self) -> None:
+    def start(self, *, cancelled: Callable[[], bool] | None = None) -> None:
         """Start the servo loop and the scene publisher; a device that cannot be opened
-        stops the server too and raises `DeviceError`."""
+        stops the server too and raises `DeviceError`. ``cancelled`` (a signal came) ends a
+        start under way (`Station.start`)."""
         try:
-            unrecorded = self.station.start()
+            unrecorded = self.station.start(cancelled=cancelled)
         except Exception:  # whatever stopped the loop, do not leave the server running
             self.server.stop()
             raise
@@ -297,10 +298,16 @@ class TchiApp:
                 f"the force ramps in again (recovery {stats.recoveries} of this session)",
                 "green",
             )
+        if stats.link_lost and faults != self._last_faults:
+            note = ("Device stopped", f"{stats.message}: cables at t_min", "red")
         if note is not None:
-            for client in list(self.server.get_clients().values()):
-                client.add_notification(note[0], note[1], color=note[2], auto_close_seconds=8.0)
+            self.notify_all(*note)
         self._last_faults = faults
+
+    def notify_all(self, title: str, body: str, colour: str = "red") -> None:
+        """A notification in every browser."""
+        for client in list(self.server.get_clients().values()):
+            client.add_notification(title, body, color=colour, auto_close_seconds=8.0)  # type: ignore[arg-type]
 
     # ------------------------------------------------------------------ roles
     def _all_panels(self) -> list[Panel]:

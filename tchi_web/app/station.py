@@ -14,6 +14,7 @@ its loop, change its settings and read what it would show (`compute_display`).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import secrets
 import threading
@@ -49,7 +50,16 @@ from tchi_web.devices import (
     recordings_dir,
     scene_meta,
 )
-from tchi_web.devices.process import PlaceFinger, Record, SetGeometry, SetLimits, SetStrategy
+from tchi_web.devices.link import device_accepts
+from tchi_web.devices.process import (
+    Effective,
+    PlaceFinger,
+    Record,
+    SetGeometry,
+    SetLimits,
+    SetStrategy,
+)
+from tchi_web.devices.protocol import DeviceInfo
 from tchi_web.haptics import Scene, load_scene
 
 __all__ = [
@@ -155,6 +165,7 @@ class Station:
         self.token = instructor_token or secrets.token_urlsafe(9)
         self.recordings = Path(recordings) if recordings is not None else recordings_dir()
         self.recording: Path | None = None  # the file being recorded
+        self.device_info: DeviceInfo | None = None  # the device's record, once started
         self._record_at_start = record
         self.loop = LoopProcess(
             self.scene.path or scene_path,
@@ -188,10 +199,15 @@ class Station:
             for listener in list(self._listeners):
                 listener(change)
 
-    def start(self) -> str:
+    def start(self, *, cancelled: Callable[[], bool] | None = None) -> str:
         """Start the servo loop (raises `DeviceError` when the device cannot be opened) and, if
-        asked, the recording; returns "" or why it could not record."""
-        self.loop.start()
+        asked, the recording; returns "" or why it could not record. The scene then holds the
+        device's effective settings (`Effective`: what it adopted from the device's record).
+        ``cancelled`` (a signal came) ends a start that is under way (`LoopProcess.start`)."""
+        self.loop.start(cancelled=cancelled)
+        if self.loop.effective is None:  # cancelled: nothing runs
+            return ""
+        self._adopt(self.loop.effective)
         if self._record_at_start:
             try:
                 self.start_recording()
@@ -224,8 +240,13 @@ class Station:
             raise TchiError(f"cannot record into {self.recordings}: {exc.strerror}") from None
         if not os.access(self.recordings, os.W_OK):
             raise TchiError(f"cannot record into {self.recordings}: not writable")
+        info = self.device_info
         meta = scene_meta(
-            self.scene, device=self.device, mode=self.mode, rate_hz=1.0 / self.loop.period
+            self.scene,
+            device=self.device,
+            mode=self.mode,
+            rate_hz=1.0 / self.loop.period,
+            device_info=None if info is None else dataclasses.asdict(info),
         )
         with self.lock:
             self.loop.send(Record(str(path), meta))
@@ -280,18 +301,33 @@ class Station:
             self.loop.send(SetGeometry(g))
         self._tell("geometry", "settings")
 
-    def set_limits(self, t_min: float, t_max: float, pulley_radius_m: float) -> None:
-        """New tension limits (N) and pulley radius (m); t_max is capped by the motors.
+    def _adopt(self, effective: Effective | None) -> None:
+        """Take the servo process's effective settings into the scene."""
+        if effective is None:
+            return
+        with self.lock:
+            self.scene.geometry = effective.geometry
+            self.scene.hardware, self.scene.limits = effective.hardware, effective.limits
+            self.device_info = effective.info
+
+    def set_limits(self, t_min: float, t_max: float, pulley_radius_m: float) -> str:
+        """New tension limits (N) and pulley radius (m); t_max is capped by the motors, and a
+        device that reports its own record (DEVICE_INFO) keeps its hardware and its clamp
+        (`device_accepts`). Returns why the edit was not taken as it was ("" if it was).
 
         Raises:
             ValueError: limits a `TensionLimits` cannot have.
         """
         hw = replace(self.scene.hardware, pulley_radius_m=pulley_radius_m)
         limits = TensionLimits(t_min=t_min, t_max=min(t_max, hw.t_max))
+        why = ""
+        if self.device_info is not None:
+            hw, limits, why = device_accepts(self.device_info, hw, limits)
         with self.lock:
             self.scene.hardware, self.scene.limits = hw, limits
             self.loop.send(SetLimits(limits, hw))
         self._tell("settings")
+        return why
 
     def set_force(
         self,

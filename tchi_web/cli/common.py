@@ -83,21 +83,43 @@ def server_arguments(p: argparse.ArgumentParser, port: int = 8080, *, mode: bool
 
 
 class StopSignal:
-    """Set by SIGTERM or SIGINT once installed. The handler only assigns an attribute: a
-    handler that took a lock (``threading.Event.set``) could wait forever for the lock its own
-    thread holds inside ``Event.wait``."""
+    """SIGTERM and SIGINT, handled without a lock: a handler that took one
+    (``threading.Event.set``) could wait forever for the lock its own thread holds inside
+    ``Event.wait``, and the command would never stop.
+
+    The first signal sets `signalled` and calls ``first`` (which must only assign flags, such as
+    `ServoLoop.halt`); the main thread sees it within `POLL_S` (`wait`). A second signal calls
+    ``second``: by default it raises ``KeyboardInterrupt`` in the main thread, at once.
+    """
 
     POLL_S = 0.05
     """`wait` looks at the flag this often, s: a signal stops a server within it."""
 
-    def __init__(self) -> None:
+    def __init__(
+        self,
+        first: Callable[[], None] | None = None,
+        *,
+        second: Callable[[], None] | None = None,
+    ) -> None:
         self.signalled = False
+        self._first, self._second = first, second
 
         def handler(signum: int, frame: Any) -> None:
-            self.signalled = True
+            if not self.signalled:
+                self.signalled = True
+                if self._first is not None:
+                    self._first()
+                return
+            if self._second is not None:
+                self._second()
+            raise KeyboardInterrupt
 
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, handler)
+
+    def on_second(self, second: Callable[[], None]) -> None:
+        """What a second signal does (before ``KeyboardInterrupt``)."""
+        self._second = second
 
     def wait(self, timeout: float | None = None) -> bool:
         """Until a signal came or ``timeout`` (s) passed; whether a signal came."""
@@ -117,12 +139,13 @@ def listening(command: str, args: argparse.Namespace, make: Callable[[], Any]) -
     port or an address in use is one line (exit 2)."""
     if not 0 < args.port < 65536:
         raise UsageError(f"tchi-web {command}: --port must be 1-65535, got {args.port}")
+    stop = StopSignal()  # before the server is built: a signal from now on stops it cleanly
     try:
         server = make()
     except OSError as exc:
         where = f"{args.host}:{args.port}"
         raise UsageError(f"tchi-web {command}: cannot serve on {where} ({exc})") from None
-    return server, StopSignal()
+    return server, stop
 
 
 def scene_path(value: str | None):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 
 from tchi_web.cli.common import (
+    StopSignal,
     UsageError,
     number,
     scene_argument,
@@ -34,8 +35,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import signal
-
     from tchi_web.devices.emulator import DeviceEmulator
     from tchi_web.devices.registry import DeviceError, listen_transport, parse_device_uri
     from tchi_web.devices.simulated import FingerPhysics, scene_target
@@ -69,8 +68,7 @@ def run(args: argparse.Namespace) -> int:
         watchdog_s=args.watchdog,
         monitor=monitor,
     )
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: emulator.stop_event.set())
+    StopSignal(emulator.halt)
     print(f"listening on {address}", flush=True)
     emulator.serve()
     stats = transport.stats

@@ -14,6 +14,7 @@ from collections.abc import Callable
 import numpy as np
 
 from tchi_web.cli.common import (
+    StopSignal,
     UsageError,
     mode_argument,
     number,
@@ -127,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
         if args.duration is None:
             args.duration = duration
     device = open_device(args.device, scene, rate_hz=args.rate)
+    device.open()  # the device's record adopted now, so that the header below holds it
     recorder = None
     if args.out is not None:
         recorder = Recorder.for_output(
@@ -138,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
                 mode=mode,
                 rate_hz=args.rate,
                 playback=str(args.playback or ""),
+                device_info=_info_dict(device),
             ),
         )
     if lead is not None:
@@ -183,14 +186,15 @@ def run(args: argparse.Namespace) -> int:
         loop.after_tick = announce
     else:
         loop.after_tick = watch
-    previous = signal.signal(signal.SIGTERM, lambda *_: loop.stop_event.set())
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    StopSignal(loop.halt)  # a second signal interrupts the tick; its `finally` commands t_min
     try:
         stats = loop.run(args.duration)
     except KeyboardInterrupt:
-        loop.stop_event.set()
         stats = loop.stats
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         if recorder is not None:
             recorder.close()
     if recorder is not None and recorder.csv is None:  # the playback's stretches, for the viewer
@@ -198,8 +202,7 @@ def run(args: argparse.Namespace) -> int:
             text = f"not rendered as asked for {1e3 * (b - a):.0f} ms"
             add_note(recorder.path, a, "unrendered", text, end_t=b)
     summary = stats.as_dict()
-    info = getattr(device, "info", None)
-    summary["device"] = None if info is None else dataclasses.asdict(info)
+    summary["device"] = _info_dict(device)
     if lead is not None:
         total = sum(b - a for a, b in unrendered)
         listed = ", ".join(f"{a:.3f}-{b:.3f} s" for a, b in unrendered[:10])
@@ -227,3 +230,9 @@ def run(args: argparse.Namespace) -> int:
         )
         return 3
     return 0
+
+
+def _info_dict(device: object) -> dict | None:
+    """The device's DEVICE_INFO record as a dict (None for a v1.0, simulated or replayed one)."""
+    info = getattr(device, "info", None)
+    return None if info is None else dataclasses.asdict(info)

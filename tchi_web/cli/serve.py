@@ -5,6 +5,9 @@ the browser.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import signal
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -61,7 +64,12 @@ def serve_app(
             **options,
         ),
     )
-    app.start()
+    if not done.signalled:
+        app.start(cancelled=lambda: done.signalled)
+    if done.signalled:  # a signal during start-up
+        app.stop()
+        print("stopped: cables at t_min", flush=True)
+        return 0
     print(f"tchi-web serving {app.station.scene.title} at {app.url}", flush=True)
     if app.trainer is not None:
         print(f"training results: {app.trainer.store.url}", flush=True)
@@ -71,13 +79,25 @@ def serve_app(
         print(f"recording to {st.recording} (--no-record starts without)", flush=True)
     else:
         print(f"not recording; recordings are kept in {st.recordings}", flush=True)
+
+    def at_once() -> None:  # a second signal: the servo process commands t_min on SIGTERM
+        pid = app.station.loop.pid
+        if pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGTERM)
+        os._exit(130)
+
+    done.on_second(at_once)
     while not done.wait(0.2):
-        if app.station.loop.stats.link_lost:
-            print(
-                f"tchi-web {command}: device link lost ({app.station.loop.stats.message}); cables "
-                "commanded to t_min",
-                file=sys.stderr,
-            )
+        loop = app.station.loop
+        if loop.stats.link_lost:
+            message = loop.stats.message
+            if loop.commanded_t_min:
+                line = f"device link lost ({message}); cables commanded to t_min"
+            else:  # nobody commands the device now: its watchdog holds the cables at t_min
+                line = f"{message}; the device's watchdog holds the cables at t_min"
+            app.notify_all("Device stopped", line)
+            print(f"tchi-web {command}: {line}", file=sys.stderr)
             app.stop()
             return 3
     app.stop()

@@ -177,3 +177,13 @@ class HapticDevice(ABC):
 
     def place_finger(self, position: VecLike) -> None:  # noqa: B027
         """Put a simulated finger at ``position`` (m), at rest (no-op for real devices)."""
+
+    def configure(
+        self, hardware: HardwareSpec, limits: TensionLimits
+    ) -> tuple[HardwareSpec, TensionLimits, str]:
+        """An edit of the hardware and the tension limits (N): what the device is driven with
+        from now on, and why that differs from the edit ("" when it is taken as it is). This
+        default takes it (the counts are converted with the new hardware); a device that
+        reports its own record keeps what it reports."""
+        self.hardware = hardware
+        return hardware, limits, ""

@@ -71,6 +71,12 @@ class DeviceEmulator:
         self.seq = 0
         self.tracker = SequenceTracker(stats=transport.stats)
         self.stop_event = threading.Event()
+        self.halted = False  # set by `halt`, from a signal handler
+
+    def halt(self) -> None:
+        """Stop serving after the period under way. Safe in a signal handler: it only assigns a
+        flag (``stop_event.set()`` takes a lock the interrupted thread may hold)."""
+        self.halted = True
 
     def info(self) -> DeviceInfo:
         """This device's DEVICE_INFO: its hardware record and limits."""
@@ -152,11 +158,11 @@ class DeviceEmulator:
                 self._monitor_sock.sendto(data, self.monitor)
 
     def serve(self) -> None:
-        """Run until `stop_event` is set (by SIGTERM/SIGINT in the CLI)."""
+        """Run until `stop_event` is set or `halt` is called (by SIGTERM/SIGINT in the CLI)."""
         realtime_priority(EMULATOR_PRIORITY)
         next_tick = time.monotonic()
         last = next_tick
-        while not self.stop_event.is_set():
+        while not (self.halted or self.stop_event.is_set()):
             now = time.monotonic()
             self.tick(min(now - last, 0.01))
             last = now

@@ -32,7 +32,7 @@ from tchi_web.devices.protocol import (
 )
 from tchi_web.devices.uri import DeviceError, Transport
 
-__all__ = ["LOST_AFTER_S", "LinkDevice", "adopt_device_info"]
+__all__ = ["LOST_AFTER_S", "LinkDevice", "adopt_device_info", "device_accepts"]
 
 LOST_AFTER_S = 0.040
 """No valid sample for this long (s) is a lost link (the loop commands t_min after 3 ms)."""
@@ -108,6 +108,9 @@ def adopt_device_info(
     except ParameterError as exc:
         raise DeviceError(f"{uri}: the device's hardware record is not usable ({exc})") from None
     t_min, t_max = limits.t_min, limits.t_max
+    if "limits.t_max" not in explicit and t_max > hardware.t_max:  # the device's motors' cap
+        t_max = hardware.t_max
+        adopted.append("t_max")
     if f32(t_min) < f32(info.t_min):
         if "limits.t_min" in explicit or "hardware.t_min" in explicit:
             raise refuse("limits.t_min (the device clamps below it)", info.t_min, t_min)
@@ -117,7 +120,8 @@ def adopt_device_info(
         if "limits.t_max" in explicit:
             raise refuse("limits.t_max (the device clamps above it)", info.t_max, t_max)
         t_max = info.t_max
-        adopted.append("t_max")
+        if "t_max" not in adopted:
+            adopted.append("t_max")
     try:
         limits = (
             TensionLimits(t_min=t_min, t_max=t_max)
@@ -131,6 +135,31 @@ def adopt_device_info(
     except ParameterError as exc:
         raise DeviceError(f"{uri}: the device's tension limits are not usable ({exc})") from None
     return hardware, limits, adopted
+
+
+def device_accepts(
+    info: DeviceInfo, hardware: HardwareSpec, limits: TensionLimits
+) -> tuple[HardwareSpec, TensionLimits, str]:
+    """What an edit of the hardware and limits (N) becomes on a device that reported
+    ``info``: the hardware the device reports (home lengths, encoder counts, gear ratio, pulley
+    radius) is what it is and stays, the limits are kept inside the device's own clamp and the
+    motors' t_max. Returns the hardware and limits to drive it with, and why they differ from the
+    edit ("" when the edit is taken as it is)."""
+    kept: list[str] = []
+    wanted = hardware
+    hardware, _, _ = adopt_device_info(info, hardware, limits, frozenset())
+    for name, unit in (("pulley_radius_m", "m"), ("gear_ratio", ""), ("home_lengths_m", "m")):
+        if getattr(hardware, name) != getattr(wanted, name):
+            kept.append(f"{name} {getattr(hardware, name)!r}{' ' + unit if unit else ''}")
+    if hardware.counts_per_turn != wanted.counts_per_turn:
+        kept.append(f"counts per turn {hardware.counts_per_turn}")
+    low = max(limits.t_min, info.t_min)
+    high = min(limits.t_max, info.t_max, hardware.t_max)
+    if (low, high) != (limits.t_min, limits.t_max):
+        kept.append(f"tensions within {low:.4g}-{high:.4g} N")
+        limits = TensionLimits(t_min=low, t_max=max(high, low))
+    why = f"the device's own record keeps {', '.join(kept)} (DEVICE_INFO)" if kept else ""
+    return hardware, limits, why
 
 
 class LinkDevice(HapticDevice):
@@ -206,7 +235,7 @@ class LinkDevice(HapticDevice):
         hardware, limits, adopted = adopt_device_info(
             info, self.hardware, self.limits, self.explicit, self.uri
         )
-        self.adopted = adopted
+        self.adopted += [a for a in adopted if a not in self.adopted]  # opened again: kept
         self._directions = info.directions
         if hardware is not self.hardware or limits is not self.limits:
             self.hardware, self.limits = hardware, limits
@@ -216,6 +245,17 @@ class LinkDevice(HapticDevice):
             )
             if self.on_adopt is not None:
                 self.on_adopt(hardware, limits)
+
+    def configure(
+        self, hardware: HardwareSpec, limits: TensionLimits
+    ) -> tuple[HardwareSpec, TensionLimits, str]:
+        """An edit (see `HapticDevice.configure`): a v1.1 device keeps the hardware it
+        reported and its clamp (`device_accepts`); a v1.0 device takes it."""
+        why = ""
+        if self.info is not None:
+            hardware, limits, why = device_accepts(self.info, hardware, limits)
+        self.hardware, self.limits = hardware, limits
+        return hardware, limits, why
 
     def describe(self) -> str:
         """One line on the device: its firmware and protocol, and what was adopted from it."""

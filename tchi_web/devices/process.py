@@ -8,8 +8,11 @@ every tick into shared memory: one row of `STATE_DTYPE` (the recording's `COLUMN
 loop's own figures) behind a `Seqlock`, and the tick start times in a `PeriodRing`. The parent
 sends typed commands (`SetTarget`, `SetLimits`, ...) through a queue the child polls every
 `COMMAND_POLL_TICKS` ticks. The child also writes the recording (`Record`), so that a session
-is recorded tick by tick whatever the parent is busy with. `LoopProcess` offers the parts of
-`ServoLoop` the app uses:
+is recorded tick by tick whatever the parent is busy with. The child never runs unwatched
+(`_ParentWatch`): when its parent dies (SIGKILL, a crash, the OOM killer) Linux sends it SIGTERM
+(``PR_SET_PDEATHSIG``), and it also checks its parent's pid every `COMMAND_POLL_TICKS` ticks;
+either way the loop commands t_min, closes the device and the process exits. `LoopProcess`
+offers the parts of `ServoLoop` the app uses:
 ``state``, ``stats``, ``target``, ``period``, ``recent_periods``, ``set_target``,
 ``release_hand``, ``send``, ``start`` and ``stop``.
 """
@@ -18,10 +21,12 @@ from __future__ import annotations
 
 import importlib
 import multiprocessing as mp
+import os
 import queue
+import signal
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from multiprocessing.sharedctypes import Synchronized
 from pathlib import Path
@@ -30,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from tchi_web.core import Geometry, HardwareSpec, Strategy, TensionLimits, VecLike
+from tchi_web.devices.protocol import DeviceInfo
 from tchi_web.devices.realtime import RING_TICKS, PeriodRing, priority_granted
 from tchi_web.devices.recording import (
     COLUMNS,
@@ -55,6 +61,7 @@ from tchi_web.haptics.scene import (
 
 __all__ = [
     "STATE_DTYPE",
+    "Effective",
     "LoopCommand",
     "LoopProcess",
     "PlaceFinger",
@@ -154,6 +161,39 @@ class Seqlock:
             time.sleep(0)
 
 
+@dataclass(frozen=True)
+class Effective:
+    """The settings the device is driven with: the servo process's, published once it opened
+    the device and adopted its record (DEVICE_INFO), and again after every edit. The app, the
+    CLI and the recording headers read these, never a copy of the scene file.
+
+    Attributes:
+        geometry, hardware, limits: as the loop uses them (m, N).
+        info: the device's DEVICE_INFO record (None for a v1.0, simulated or replayed device).
+        adopted: the fields taken from the device's record at start.
+        note: why the last edit was not taken as it was ("" when it was).
+    """
+
+    geometry: Geometry
+    hardware: HardwareSpec
+    limits: TensionLimits
+    info: DeviceInfo | None = None
+    adopted: tuple[str, ...] = ()
+    note: str = ""
+
+    @classmethod
+    def of(cls, loop: ServoLoop, note: str = "") -> Effective:
+        device = loop.device
+        return cls(
+            loop.scene.geometry,
+            loop.scene.hardware,
+            loop.scene.limits,
+            getattr(device, "info", None),
+            tuple(getattr(device, "adopted", ())),
+            note,
+        )
+
+
 # ------------------------------------------------------------------------------- commands
 
 
@@ -161,9 +201,13 @@ class Seqlock:
 class LoopCommand(ABC):
     """A command from the app to the servo loop in the child process."""
 
+    changes_settings = False
+    """The child publishes the new `Effective` settings after the command."""
+
     @abstractmethod
-    def apply(self, loop: ServoLoop) -> None:
-        """Carry the command out on the loop (in the child, between ticks)."""
+    def apply(self, loop: ServoLoop) -> str | None:
+        """Carry the command out on the loop (in the child, between ticks); a command that
+        changes settings returns why the device kept something else ("" if nothing)."""
 
 
 @dataclass(frozen=True)
@@ -197,9 +241,11 @@ class SetGeometry(LoopCommand):
     """New base lengths."""
 
     geometry: Geometry
+    changes_settings = True
 
-    def apply(self, loop: ServoLoop) -> None:
+    def apply(self, loop: ServoLoop) -> str:
         loop.set_geometry(self.geometry)
+        return ""
 
 
 @dataclass(frozen=True)
@@ -208,9 +254,10 @@ class SetLimits(LoopCommand):
 
     limits: TensionLimits
     hardware: HardwareSpec
+    changes_settings = True
 
-    def apply(self, loop: ServoLoop) -> None:
-        loop.set_limits(self.limits, self.hardware)
+    def apply(self, loop: ServoLoop) -> str:
+        return loop.set_limits(self.limits, self.hardware)
 
 
 @dataclass(frozen=True)
@@ -286,7 +333,53 @@ class _Metrics:
         self.metrics.observe(tick.step.t, tick.step)
 
 
+PR_SET_PDEATHSIG = 1
+"""Linux's prctl option: the signal a process gets when its parent dies."""
+
+
+def die_with_parent() -> bool:
+    """Ask Linux to send this process SIGTERM when its parent dies (``PR_SET_PDEATHSIG``);
+    whether it could (not on other systems: the parent's pid is also watched, `_ParentWatch`)."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+        return libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+class _ParentWatch:
+    """The servo process's guard against running unwatched: SIGTERM (also sent by Linux when
+    the parent dies, `die_with_parent`) halts the loop, a parent whose pid changed (the child
+    was re-parented: the parent is gone) halts it too, and SIGINT is left to the parent (a
+    Ctrl-C in a terminal reaches the whole process group; the parent sends `Stop`)."""
+
+    def __init__(self, parent_pid: int):
+        self.parent_pid = parent_pid
+        self.loop: ServoLoop | None = None
+        self.signalled = False
+        self.orphaned = False
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, self._terminate)
+        die_with_parent()
+
+    def _terminate(self, signum: int, frame: Any) -> None:
+        self.signalled = True  # only flags: a lock taken here could deadlock
+        if self.loop is None:  # still starting: nothing is commanded yet, so go at once
+            raise SystemExit(0)
+        self.loop.halt()
+
+    def check(self, loop: ServoLoop) -> None:
+        """Every `COMMAND_POLL_TICKS` ticks: halt the loop if the parent is gone."""
+        if self.signalled or os.getppid() != self.parent_pid:
+            self.orphaned = self.orphaned or os.getppid() != self.parent_pid
+            loop.halt()
+
+
 def _child(
+    parent_pid: int,
     modules: list[str],
     scene_path: str,
     uri: str,
@@ -299,6 +392,9 @@ def _child(
 ) -> None:
     from tchi_web.haptics.scene import load_scene
 
+    watch = _ParentWatch(parent_pid)
+    if os.getppid() != parent_pid:  # the parent died before the guard was set
+        return
     try:
         for module in modules:  # extensions registered in the parent: register them here too
             importlib.import_module(module)
@@ -312,6 +408,9 @@ def _child(
         points = np.array([sites[n]["skin"] for n in names], dtype=float).reshape(-1, 3)
         metrics = ContactMetrics(points, names, TOUCH_RADIUS_M)
         loop.observers.append(_Metrics(metrics))
+        watch.loop = loop
+        if watch.signalled:
+            loop.halt()
         touched = np.zeros(SITES)
     except Exception as exc:  # any failure to start is reported to the parent, which raises
         replies.put(("error", f"{type(exc).__name__}: {exc}"))
@@ -341,21 +440,27 @@ def _child(
 
     def publish(loop: ServoLoop) -> None:
         if loop.stats.ticks % COMMAND_POLL_TICKS == 0:
+            watch.check(loop)
             try:
                 while True:
-                    commands.get_nowait().apply(loop)
+                    command = commands.get_nowait()
+                    note = command.apply(loop)
+                    if command.changes_settings:
+                        replies.put(("settings", Effective.of(loop, note or "")))
             except queue.Empty:
                 pass
         if loop.state is not None:
             state.write(row(loop.state, True))
 
     loop.after_tick = publish
-    replies.put(("ready", ""))
-    stats = loop.run()
+    replies.put(("ready", Effective.of(loop)))
+    stats = loop.run()  # its last command is t_min, and it closes (disables) the device
     if loop.recorder is not None:
         loop.recorder.close()
     if loop.state is not None:
         state.write(row(loop.state, False))
+    if watch.orphaned or os.getppid() != parent_pid:  # nobody reads the replies: go at once
+        os._exit(0)
     replies.put(("done", stats.message))
 
 
@@ -395,6 +500,7 @@ class LoopProcess:
             name="tchi-servo",
             daemon=True,
             args=(
+                os.getpid(),
                 sorted({*device_extensions(), *object_extensions()}),
                 str(scene_path),
                 device,
@@ -407,18 +513,48 @@ class LoopProcess:
             ),
         )
         self._message = ""
+        self.effective: Effective | None = None
+        """The device's effective settings (`Effective`), once started; `refresh` reads the
+        newer ones the servo process published after an edit."""
 
-    def start(self, timeout_s: float = 30.0) -> None:
-        """Start the child; raises `DeviceError` if it cannot open the device."""
+    def start(
+        self, timeout_s: float = 30.0, *, cancelled: Callable[[], bool] | None = None
+    ) -> None:
+        """Start the child; raises `DeviceError` if it cannot open the device. ``cancelled``
+        (say, a signal came) is asked every 50 ms meanwhile: if True, the child is stopped and
+        `start` returns with `effective` None."""
         self._process.start()
-        try:
-            kind, message = self._replies.get(timeout=timeout_s)
-        except queue.Empty:
-            self._process.kill()
-            raise DeviceError("the servo process did not start") from None
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                kind, message = self._replies.get(timeout=0.05)
+                break
+            except queue.Empty:
+                if cancelled is not None and cancelled():
+                    self._process.terminate()  # it exits at once, or halts the loop (t_min)
+                    self._process.join(5)
+                    return
+                if time.monotonic() > deadline or not self._process.is_alive():
+                    self._process.kill()
+                    raise DeviceError("the servo process did not start") from None
         if kind == "error":
             self._process.join(5)
             raise DeviceError(message.split(": ", 1)[-1])
+        self.effective = message
+
+    def refresh(self) -> Effective | None:
+        """Take what the servo process published since (new `Effective` settings, why it
+        ended); returns the newest settings."""
+        try:
+            while True:
+                kind, message = self._replies.get_nowait()
+                if kind == "settings":
+                    self.effective = message
+                elif kind == "done" and message:
+                    self._message = message
+        except queue.Empty:
+            pass
+        return self.effective
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the loop (its last command is t_min) and wait for the child."""
@@ -478,14 +614,8 @@ class LoopProcess:
         dead = self._process.pid is not None and not self._process.is_alive()
         lost = dead or (r is not None and bool(r["link_lost"]))
         if lost and not self._message:
-            try:
-                while True:
-                    kind, message = self._replies.get_nowait()
-                    if kind == "done" and message:
-                        self._message = message
-            except queue.Empty:
-                pass
-            self._message = self._message or "the servo process ended"
+            self.refresh()
+            self._message = self._message or self._ended()
         if r is None:
             return LoopStats(link_lost=lost, message=self._message if lost else "")
         faults = int(r["faults"])
@@ -499,6 +629,30 @@ class LoopProcess:
             priority="SCHED_FIFO" if r["fifo"] else "normal",
             recoveries=int(r["recoveries"]),
         )
+
+    def _ended(self) -> str:
+        """Why the servo process is gone, for a user."""
+        code = self._process.exitcode
+        if code is None:
+            return "the servo process ended"
+        if code < 0:
+            try:
+                name = signal.Signals(-code).name
+            except ValueError:
+                name = f"signal {-code}"
+            return f"the servo process was killed ({name})"
+        return f"the servo process ended (exit status {code})"
+
+    @property
+    def alive(self) -> bool:
+        """Whether the servo process runs (False before `start` and after it ended)."""
+        return self._process.is_alive()
+
+    @property
+    def commanded_t_min(self) -> bool:
+        """Whether the loop is running or ended as it should (its last command t_min): False
+        when the servo process was killed or crashed."""
+        return self._process.is_alive() or self._process.exitcode == 0
 
     def metrics(self, names: Sequence[str]) -> ContactTotals | None:
         """What the finger did since the last `ResetMetrics`, from every tick of the loop;

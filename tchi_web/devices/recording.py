@@ -18,6 +18,7 @@ answer) go to a side file, ``FILE.tchi.notes``, one JSON object per line (`add_n
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import struct
@@ -341,12 +342,15 @@ class Recording:
 
 def scene_meta(scene: Scene, **more) -> dict:
     """The header entries that let a viewer draw a recording as it was run: the scene file,
-    its title, the geometry (m) and the tension limits (N), and ``more``."""
+    its title, the geometry (m), the tension limits (N) and the hardware (SI units) the device
+    was driven with (write it after the device's record was adopted: `Effective`), and
+    ``more``."""
     return {
         "scene": str(scene.path) if scene.path is not None else "",
         "title": scene.title,
         "geometry": {"lx": scene.geometry.lx, "lz": scene.geometry.lz},
         "limits": {"t_min": scene.limits.t_min, "t_max": scene.limits.t_max},
+        "hardware": dataclasses.asdict(scene.hardware),
         **more,
     }
 

@@ -15,8 +15,10 @@ Each tick (default 1 kHz) runs in three stages, as CHAI3D's haptic tool does:
 Safety, as mature haptic SDKs do it: forces ramp in over ``ramp_s`` at start and after any
 fault, and the ramp only begins once the unramped force is small (a finger that starts inside
 the back is not slammed); a stale sample or a lost link commands t_min at once; tensions never
-leave the limits. Timing (priority, sleeping and spinning, the switch interval) is
-`tchi_web.devices.realtime`'s.
+leave the limits. A short gap is not a fault (`Gap`): when fresh samples come back within the
+device's watchdog period and the finger has moved less than `GAP_MOVE_M`, the force returns to
+what it was over `RESUME_S`, not over a whole ramp-in. Timing (priority, sleeping and spinning,
+the switch interval) is `tchi_web.devices.realtime`'s.
 """
 
 from __future__ import annotations
@@ -65,6 +67,13 @@ RAMP_S = 0.5
 """Forces ramp in over this long (s) at start and after a fault."""
 RAMP_BELOW_N = 1.0
 """The ramp starts only once the unramped contact force is below this (N)."""
+GAP_S = 0.020
+"""A gap of stale samples this long (s) or shorter is bridged (`Gap`); a device that reports
+its watchdog period (DEVICE_INFO) sets it instead: a longer gap tripped the watchdog anyway."""
+GAP_MOVE_M = 0.002
+"""A gap is bridged only if the finger moved less than this (m) across it."""
+RESUME_S = 0.005
+"""After a bridged gap the force returns to its gain before the gap over this long (s)."""
 RECOVERY_BACKOFF_S = (0.0, 0.02, 0.04, 0.08, 0.16)
 """After a device fault the loop sends ENABLE at these delays (s) from the fault, each try
 waiting for the device to answer healthy; after the last one a further 0.32 s without recovery
@@ -102,6 +111,8 @@ class LoopStats:
     recoveries: int = 0
     """Device faults the loop recovered from (ENABLE sent, the device healthy again, the force
     ramped in)."""
+    bridged: int = 0
+    """Short gaps of stale samples the force came back from within `RESUME_S` (`Gap`)."""
     gave_up: bool = False
     """The device kept faulting (more than `FAULT_LIMIT` in `FAULT_WINDOW_S`) or did not recover
     after the last ENABLE: the run ended with the cables at t_min."""
@@ -120,6 +131,28 @@ class LoopStats:
                 )
             out[f.name] = value
         return out
+
+
+@dataclass
+class Gap:
+    """A run of stale samples under way (the cables at t_min meanwhile): when it began (s, the
+    loop's clock), the ramp's gain and the fingertip (m) before it.
+
+    When a fresh sample comes, the gap is **bridged** if it lasted at most the device's
+    watchdog period (`GAP_S` when the device does not say) and the finger moved less than
+    `GAP_MOVE_M`: the gain returns to ``gain`` over `RESUME_S`. Otherwise (a long gap, a big
+    jump) the force ramps in from zero as after a fault.
+    """
+
+    since: float
+    gain: float
+    position: tuple[float, float, float] | None
+
+    def bridged(self, now: float, x: VecLike, limit_s: float) -> bool:
+        if now - self.since > limit_s or self.position is None:
+            return False
+        p = self.position
+        return math.dist((x[0], x[1], x[2]), p) < GAP_MOVE_M
 
 
 class Recovery:
@@ -227,11 +260,14 @@ class ServoLoop:
         self.realtime = realtime
         self.periods = periods or PeriodRing()
         self.stop_event = threading.Event()
+        self.halted = False  # set by `halt`, from a signal handler
         self.state: TickState | None = None
         self.stats = LoopStats()
         self.thread: threading.Thread | None = None
         self._gain = 0.0
         self._armed = False
+        self._resume_to = 0.0  # a bridged gap: the gain to return to over RESUME_S
+        self.gap: Gap | None = None
         self._last_x: tuple[float, float, float] | None = None
         self.after_tick: Callable[[ServoLoop], None] | None = None  # e.g. publish the state
         self.observers: list[Callable[[TickState], None]] = []  # fed every tick's state
@@ -260,9 +296,13 @@ class ServoLoop:
         self.scene.geometry = geometry
         self.device.set_geometry(geometry)
 
-    def set_limits(self, limits: TensionLimits, hardware: HardwareSpec) -> None:
-        """New tension limits (N) and hardware; the safe tensions follow."""
+    def set_limits(self, limits: TensionLimits, hardware: HardwareSpec) -> str:
+        """New tension limits (N) and hardware, as the device takes them
+        (`HapticDevice.configure`); the safe tensions follow. Returns why the device kept
+        something else ("" when it took the edit)."""
+        hardware, limits, why = self.device.configure(hardware, limits)
         self.scene.hardware, self.scene.limits = hardware, limits
+        return why
 
     def set_strategy(self, strategy: Strategy) -> None:
         """How an infeasible force is mapped (see `map_force`)."""
@@ -279,9 +319,32 @@ class ServoLoop:
 
     def reset_ramp(self) -> None:
         """Start the force ramp-in again (after a fault)."""
-        self._gain, self._armed = 0.0, False
+        self._gain, self._armed, self._resume_to = 0.0, False, 0.0
+        self.gap = None
+
+    @property
+    def gap_limit_s(self) -> float:
+        """The longest gap that is bridged, s: the device's watchdog period, else `GAP_S`."""
+        info = getattr(self.device, "info", None)
+        watchdog_us = getattr(info, "watchdog_us", 0)
+        return watchdog_us * 1e-6 if watchdog_us else GAP_S
+
+    def _resume(self, t: float, x: Vec3) -> None:
+        """A fresh sample after a gap: bridge it, or ramp in from zero (`Gap`)."""
+        gap, self.gap = self.gap, None
+        if gap is not None and gap.gain > 0.0 and gap.bridged(t, x, self.gap_limit_s):
+            self._armed, self._gain, self._resume_to = True, 0.0, gap.gain
+            self.stats.bridged += 1
+        else:
+            self.reset_ramp()
 
     def _ramp(self, magnitude: float) -> float:
+        if self._resume_to > 0.0:  # a bridged gap: back to the gain before it
+            step = self._resume_to * self.period / RESUME_S
+            self._gain = min(self._resume_to, self._gain + step)
+            if self._gain >= self._resume_to:
+                self._resume_to = 0.0
+            return self._gain
         if not self._armed:
             if magnitude > self.ramp_below:
                 return 0.0
@@ -297,6 +360,12 @@ class ServoLoop:
         )
         self.thread.start()
         return self.thread
+
+    def halt(self) -> None:
+        """End the run after the tick under way (its last command is t_min). Safe in a signal
+        handler: it only assigns a flag, where ``stop_event.set()`` takes a lock that the
+        interrupted thread may hold."""
+        self.halted = True
 
     def stop(self, timeout: float = 2.0) -> None:
         self.stop_event.set()
@@ -317,7 +386,9 @@ class ServoLoop:
             deadline = t0
             n_max = None if duration_s is None else max(1, round(duration_s / self.period))
             try:
-                while not self.stop_event.is_set() and (n_max is None or stats.ticks < n_max):
+                while not (self.halted or self.stop_event.is_set()) and (
+                    n_max is None or stats.ticks < n_max
+                ):
                     if self.realtime:
                         self.wait(deadline)
                     start = clock()
@@ -409,7 +480,7 @@ class ServoLoop:
             return None
         if sample is None or (self.realtime and time.monotonic() - sample.t > self.stale_s):
             self.stats.stale += 1
-            self._go_safe(t, faults)
+            self._hold_off(t, faults)
             return None
         if faults:
             name = f"device fault 0x{faults:x}"
@@ -437,7 +508,10 @@ class ServoLoop:
             return None
         if self.path is not None:
             self.set_target(self.path(t))
-        return (float(p[0]), float(p[1]), float(p[2]))
+        x = (float(p[0]), float(p[1]), float(p[2]))
+        if self.gap is not None:
+            self._resume(t, x)
+        return x
 
     def _desired(self, t: float, x: Vec3) -> tuple[Vec3, Vec3, float, Contact | None, str]:
         """The compute stage before the map: the contact force at ``x`` (the proxy), the
@@ -473,6 +547,17 @@ class ServoLoop:
             self.recorder.append(tick)
         for observer in self.observers:
             observer(tick)
+
+    def _hold_off(self, t: float, faults: int) -> None:
+        """A stale sample: cables to t_min now, and a `Gap` begins (or goes on), to be bridged
+        or not when fresh samples come back."""
+        if self.gap is None:
+            last = self.state
+            position = last.step.position if last is not None and not last.safe else None
+            self.gap = Gap(t, self._gain, position)
+        gap = self.gap
+        self._go_safe(t, faults)
+        self.gap = gap
 
     def _go_safe(self, t: float, faults: int, x: tuple[float, float, float] | None = None) -> None:
         """Cables to t_min now; the force ramps in again afterwards."""

@@ -229,6 +229,14 @@ class SimulatedDevice(HapticDevice):
     def advance(self, dt: float) -> None:
         self.physics.step(dt)
 
+    def configure(
+        self, hardware: HardwareSpec, limits: TensionLimits
+    ) -> tuple[HardwareSpec, TensionLimits, str]:
+        """The simulated mechanism takes any edit: its pulleys and encoders are the new ones."""
+        self.hardware = self.physics.hardware = hardware
+        self.physics.limits = limits
+        return hardware, limits, ""
+
     def set_target(self, position: VecLike | None) -> None:
         self.physics.hold_target(position)
 

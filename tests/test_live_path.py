@@ -1,0 +1,124 @@
+"""The live path a lab relies on, with real processes: ``tchi-web serve`` that always stops, a
+servo process that never runs without its parent, and a short link gap that is not a fault (in
+``test_devices``: `test_a_short_gap_is_not_a_fault`)."""
+
+import os
+import random
+import signal
+import socket
+import time
+import uuid
+
+import pytest
+from processes import gone, marked, serve, serving, servo_of
+
+from tchi_web.app.viewer import free_port
+from tchi_web.devices.protocol import Sample, Status, decode
+from tchi_web.haptics.scene import SCENES
+
+WALL = str(SCENES / "wall.toml")
+T_MIN = 0.22  # wall.toml's t_min, N
+
+pytestmark = pytest.mark.slow
+
+
+def monitor_socket() -> tuple[socket.socket, int]:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.5)
+    return sock, sock.getsockname()[1]
+
+
+def samples_until(sock: socket.socket, done, timeout: float = 60.0) -> list[Sample]:
+    """The emulator's samples (its ``--monitor`` copy) until ``done(sample)`` is true."""
+    seen: list[Sample] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            sample = Sample.unpack(decode(sock.recv(2048)).payload)
+        except TimeoutError:
+            continue
+        seen.append(sample)
+        if done(sample):
+            return seen
+    raise AssertionError(f"no such sample in {timeout} s ({len(seen)} seen)")
+
+
+def test_the_servo_process_dies_with_its_parent(emulator):
+    """SIGKILL of ``serve``: its servo process commands t_min, disables the device and exits
+    (before, it went on driving the device for minutes with parent pid 1)."""
+    sock, port = monitor_socket()
+    emu = emulator(
+        "--listen", "udp://127.0.0.1:0", "--scene", WALL, "--monitor", f"udp://127.0.0.1:{port}"
+    )
+    marker = uuid.uuid4().hex
+    port_args = ("--no-record", "--port", str(free_port()))
+    proc = serve("--device", emu.uri, "--scene", WALL, *port_args, marker=marker)
+    try:
+        serving(proc)
+        servo = [servo_of(proc.pid)]
+        samples_until(sock, lambda s: bool(s.status & Status.ENABLED))
+        proc.kill()
+        proc.wait()
+        assert gone(servo), "the servo process outlived its parent"
+        last = samples_until(sock, lambda s: not s.status & Status.ENABLED, timeout=10.0)[-1]
+        assert last.applied == pytest.approx((T_MIN,) * 3)
+        assert gone(marked(marker), timeout=10.0), "a process of serve outlived it"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_a_killed_servo_process_ends_serve_with_exit_3_and_one_line():
+    proc = serve("--scene", WALL, "--no-record", "--port", str(free_port()))
+    try:
+        serving(proc)
+        servo = servo_of(proc.pid)
+        os.kill(servo, signal.SIGKILL)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 3
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "servo process was killed (SIGKILL)" in lines[0], lines
+    assert "watchdog" in lines[0]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_serve_stops_on_a_signal_whenever_it_lands(sig):
+    """A signal at random moments of start-up and serving: serve always ends, with no
+    traceback, and leaves no process behind (no lock is taken in its signal handler)."""
+    rng = random.Random(int(sig))
+    for delay in [rng.uniform(0.0, 3.0) for _ in range(3)] + [None]:
+        marker = uuid.uuid4().hex
+        proc = serve("--scene", WALL, "--no-record", "--port", str(free_port()), marker=marker)
+        try:
+            if delay is None:
+                serving(proc)  # and once while it serves
+            else:
+                time.sleep(delay)
+            proc.send_signal(sig)
+            _, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode in (0, 130, -int(sig)), (delay, proc.returncode, err)
+        assert "Traceback" not in err, err
+        assert gone(marked(marker), timeout=10.0), f"left running after a signal at {delay} s"
+
+
+def test_a_second_ctrl_c_stops_serve_at_once():
+    marker = uuid.uuid4().hex
+    proc = serve("--scene", WALL, "--no-record", "--port", str(free_port()), marker=marker)
+    try:
+        serving(proc)
+        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode in (0, 130), err
+    assert "Traceback" not in err, err
+    assert gone(marked(marker), timeout=10.0)
