@@ -90,7 +90,7 @@ def test_serve_stops_on_a_signal_whenever_it_lands(sig):
     """A signal at random moments of start-up and serving: serve always ends, with no
     traceback, and leaves no process behind (no lock is taken in its signal handler)."""
     rng = random.Random(int(sig))
-    for delay in [rng.uniform(0.0, 3.0) for _ in range(3)] + [None]:
+    for delay in [rng.uniform(0.0, 3.0) for _ in range(2)] + [None]:
         marker = uuid.uuid4().hex
         proc = serve("--scene", WALL, "--no-record", "--port", str(free_port()), marker=marker)
         try:

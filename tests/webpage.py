@@ -15,8 +15,10 @@ from tchi_web.app.viewer import free_port
 
 SHOTS = ROOT / "out" / "screenshots"
 TOKEN = "test-token"
-FRAME_RATE_HZ = 12
-"""Animation frames per second of a test page; viser draws and drains its messages in them."""
+FRAME_RATE_HZ = 6
+"""Animation frames per second of a test page; viser draws and drains its messages in them
+(software WebGL draws each frame on the CPU: 6 instead of 12 took the browser tests from 361 s
+to 292 s here, each wait still ending when what it checks is there)."""
 DRAFT_DPR = 0.25
 """Device pixels per CSS pixel of the 3D view of a page that no test looks at (viser's
 ``fixedDpr``): software WebGL's cost grows with the pixels drawn, the layout stays the same."""

@@ -65,8 +65,8 @@ def noise_for_weber(weber: float) -> float:
     if not 0.005 <= weber <= 2.0:
         raise ParameterError(f"weber must be in 0.005..2, got {weber}")
     target = (CRITERION - LAPSE / 12) / (1 - LAPSE)
-    low, high = 1e-4, 5.0  # P(correct) falls as σ grows: bisect
-    for _ in range(60):
+    low, high = 1e-4, 5.0  # P(correct) falls as σ grows: bisect to 1e-10 (36 halvings)
+    while high - low > 1e-10:
         mid = 0.5 * (low + high)
         low, high = (mid, high) if correct_probability(weber, mid) > target else (low, mid)
     return 0.5 * (low + high)
