@@ -74,6 +74,11 @@ class GuiClient:
         with self._lock:
             return any(text in repr(m) for m in self.messages)
 
+    def count(self) -> int:
+        """Messages received so far."""
+        with self._lock:
+            return len(self.messages)
+
     def set(self, handle, value) -> None:
         """Use a widget as a person would: its new ``value`` sent from this client."""
         message = {

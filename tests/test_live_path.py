@@ -4,16 +4,20 @@ servo process that never runs without its parent, and a short link gap that is n
 
 import os
 import random
+import resource
 import signal
 import socket
 import time
 import uuid
 
 import pytest
-from processes import gone, marked, serve, serving, servo_of
+from guiclient import GuiClient
+from processes import finish, gone, last_json, marked, serve, serving, servo_of, tchi
+from webpage import wait_for
 
 from tchi_web.app.viewer import free_port
 from tchi_web.devices.protocol import Sample, Status, decode
+from tchi_web.devices.recording import read_recording
 from tchi_web.haptics.scene import SCENES
 
 WALL = str(SCENES / "wall.toml")
@@ -122,3 +126,58 @@ def test_a_second_ctrl_c_stops_serve_at_once():
     assert proc.returncode in (0, 130), err
     assert "Traceback" not in err, err
     assert gone(marked(marker), timeout=10.0)
+
+
+def file_size_limit(limit_bytes: int):
+    """A ``preexec_fn``: the process and its children may write files of at most this size."""
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return limit
+
+
+def test_a_run_whose_recording_fails_runs_on_and_exits_5_with_one_line(tmp_path):
+    """The disk fills (a 200 kB file size limit): the recording stops, the loop runs its 3 s,
+    ``run`` exits 5 with one line, and the rows written before read back."""
+    out = tmp_path / "full.tchi"
+    proc = tchi(
+        "run", "--device", "sim?script=push", "--scene", WALL, "--duration", "3",
+        "--out", str(out), "--json", preexec_fn=file_size_limit(200_000),
+    )  # fmt: skip
+    rc, stdout, err = finish(proc, timeout=120)
+    assert rc == 5, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "recording stopped" in lines[0] and "File too large" in lines[0]
+    assert last_json(stdout)["ticks"] >= 2900  # the loop ran on to the end
+    rec = read_recording(out)
+    assert 500 < len(rec) <= 200_000 // 171
+
+
+def test_a_serve_whose_recording_fails_says_so_and_serves_on(tmp_path):
+    """The servo process's recording fails (a 1.5 MB file size limit): the Sessions panel says
+    "Not recording: <reason>", the loop runs on, and serve stops cleanly afterwards."""
+    port = free_port()
+    proc = tchi(
+        "serve", "--scene", WALL, "--device", "sim?script=push", "--port", str(port),
+        "--recordings", str(tmp_path), preexec_fn=file_size_limit(1_500_000),
+    )  # fmt: skip
+    client = None
+    try:
+        serving(proc)
+        client = GuiClient(f"http://127.0.0.1:{port}")
+        wait_for(lambda: client.seen("Not recording:"), timeout=120, what="the panel's reason")
+        assert client.seen("File too large")
+        before = client.count()
+        wait_for(lambda: client.count() > before + 20, what="the scene still published")
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if client is not None:
+            client.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    (recording,) = tmp_path.glob("*.tchi")
+    assert len(read_recording(recording)) > 1000

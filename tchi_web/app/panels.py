@@ -697,11 +697,14 @@ class SessionsPanel(Panel):
     def sync(self) -> None:
         rec = self.station.recording
         self.record.value = rec is not None
-        self.status.content = (
-            f"Recording to `{rec.name}` in {self.station.recordings}"
-            if rec is not None
-            else f"Not recording. Recordings are kept in {self.station.recordings}."
-        )
+        if rec is not None:
+            self.status.content = f"Recording to `{rec.name}` in {self.station.recordings}"
+        elif self.station.record_error:
+            self.status.content = f"Not recording: {self.station.record_error}"
+        else:
+            self.status.content = (
+                f"Not recording. Recordings are kept in {self.station.recordings}."
+            )
         names = self._names() or ("(none yet)",)
         if tuple(self.pick.options) != names:
             self.pick.options = names

@@ -303,6 +303,9 @@ class TchiApp:
         if note is not None:
             self.notify_all(*note)
         self._last_faults = faults
+        failed = self.station.check_recording()
+        if failed:
+            self.notify_all("Recording stopped", f"{failed}; the servo loop runs on")
 
     def notify_all(self, title: str, body: str, colour: str = "red") -> None:
         """A notification in every browser."""

@@ -166,6 +166,7 @@ class Station:
         self.recordings = Path(recordings) if recordings is not None else recordings_dir()
         self.recording: Path | None = None  # the file being recorded
         self.device_info: DeviceInfo | None = None  # the device's record, once started
+        self.record_error = ""  # why the last recording stopped on its own ("" if none did)
         self._record_at_start = record
         self.loop = LoopProcess(
             self.scene.path or scene_path,
@@ -251,8 +252,22 @@ class Station:
         with self.lock:
             self.loop.send(Record(str(path), meta))
             self.recording = path
+            self.record_error = ""
         self._tell("settings")
         return path
+
+    def check_recording(self) -> str:
+        """Whether the servo process's recording failed since the last call: its reason (the
+        recording is then over, `record_error` says why) or ""."""
+        self.loop.refresh()
+        error = self.loop.record_error
+        if not error or error == self.record_error:
+            return ""
+        with self.lock:
+            self.record_error = error
+            self.recording = None
+        self._tell("settings")
+        return error
 
     def stop_recording(self) -> None:
         """End the recording under way (the file is complete once the loop has taken it)."""

@@ -188,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
         loop.after_tick = watch
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
     StopSignal(loop.halt)  # a second signal interrupts the tick; its `finally` commands t_min
+    if hasattr(signal, "SIGXFSZ"):  # a file size limit fails the recording, not the loop
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     try:
         stats = loop.run(args.duration)
     except KeyboardInterrupt:
@@ -195,12 +197,13 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        if recorder is not None:
+        if recorder is not None and loop.recorder is recorder:  # not dropped by a failure
             recorder.close()
-    if recorder is not None and recorder.csv is None:  # the playback's stretches, for the viewer
+    kept = recorder if recorder is not None and loop.recorder is recorder else None
+    if kept is not None and kept.csv is None:  # the playback's stretches, for the viewer
         for a, b in unrendered:
             text = f"not rendered as asked for {1e3 * (b - a):.0f} ms"
-            add_note(recorder.path, a, "unrendered", text, end_t=b)
+            add_note(kept.path, a, "unrendered", text, end_t=b)
     summary = stats.as_dict()
     summary["device"] = _info_dict(device)
     if lead is not None:
@@ -229,6 +232,13 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 3
+    if stats.record_error:
+        print(
+            f"tchi-web run: recording stopped ({stats.record_error}); the rows before it are "
+            "readable",
+            file=sys.stderr,
+        )
+        return 5
     return 0
 
 

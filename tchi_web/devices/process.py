@@ -43,6 +43,7 @@ from tchi_web.devices.recording import (
     MODES,
     Mode,
     Recorder,
+    RecordingError,
     TickState,
     tick_values,
 )
@@ -312,12 +313,14 @@ class Record(LoopCommand):
         if loop.recorder is not None:
             loop.recorder.close()
             loop.recorder = None
+        loop.stats.record_error = ""
         if self.path is not None:
             objects = [o.name for o in loop.scene.objects]
             try:
                 loop.recorder = Recorder(self.path, objects=objects, meta=self.meta)
-            except OSError:  # the parent checked the folder; the loop runs on regardless
+            except (OSError, RecordingError) as exc:  # the loop runs on regardless; say why
                 loop.recorder = None
+                loop.stats.record_error = str(exc)
 
 
 # ---------------------------------------------------------------------------------- child
@@ -363,6 +366,8 @@ class _ParentWatch:
         self.orphaned = False
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, self._terminate)
+        if hasattr(signal, "SIGXFSZ"):  # a file size limit fails the recording, not the loop
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         die_with_parent()
 
     def _terminate(self, signum: int, frame: Any) -> None:
@@ -438,9 +443,14 @@ def _child(
             touched,
         )
 
+    reported = [""]  # the recording's failure last told to the parent
+
     def publish(loop: ServoLoop) -> None:
         if loop.stats.ticks % COMMAND_POLL_TICKS == 0:
             watch.check(loop)
+            if loop.stats.record_error != reported[0]:
+                reported[0] = loop.stats.record_error
+                replies.put(("record", reported[0]))
             try:
                 while True:
                     command = commands.get_nowait()
@@ -513,6 +523,8 @@ class LoopProcess:
             ),
         )
         self._message = ""
+        self.record_error = ""
+        """Why the servo process's recording stopped ("" while it records), after `refresh`."""
         self.effective: Effective | None = None
         """The device's effective settings (`Effective`), once started; `refresh` reads the
         newer ones the servo process published after an edit."""
@@ -550,6 +562,8 @@ class LoopProcess:
                 kind, message = self._replies.get_nowait()
                 if kind == "settings":
                     self.effective = message
+                elif kind == "record":
+                    self.record_error = message
                 elif kind == "done" and message:
                     self._message = message
         except queue.Empty:

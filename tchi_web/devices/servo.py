@@ -23,7 +23,9 @@ the switch interval) is `tchi_web.devices.realtime`'s.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -113,6 +115,9 @@ class LoopStats:
     ramped in)."""
     bridged: int = 0
     """Short gaps of stale samples the force came back from within `RESUME_S` (`Gap`)."""
+    record_error: str = ""
+    """Why the recording stopped (a full disk, a folder removed); "" while it records. The loop
+    runs on; the rows written before stay readable."""
     gave_up: bool = False
     """The device kept faulting (more than `FAULT_LIMIT` in `FAULT_WINDOW_S`) or did not recover
     after the last ENABLE: the run ended with the cables at t_min."""
@@ -409,7 +414,10 @@ class ServoLoop:
                 device.command(self.safe_tensions)
                 device.close()
                 if self.recorder is not None:
-                    self.recorder.flush()
+                    try:
+                        self.recorder.flush()
+                    except OSError as exc:
+                        self.drop_recorder(exc)
         self._summarise(tally, stage_sum)
         return stats
 
@@ -544,7 +552,10 @@ class ServoLoop:
         """The tick is done: the latest state, the recorder and every observer."""
         self.state = tick
         if self.recorder is not None:
-            self.recorder.append(tick)
+            try:
+                self.recorder.append(tick)
+            except OSError as exc:
+                self.drop_recorder(exc)
         for observer in self.observers:
             observer(tick)
 
@@ -558,6 +569,16 @@ class ServoLoop:
         gap = self.gap
         self._go_safe(t, faults)
         self.gap = gap
+
+    def drop_recorder(self, exc: OSError) -> None:
+        """The recording failed (a full disk, a folder removed): stop it, say why in
+        `LoopStats.record_error`, and run on; what was written stays readable."""
+        recorder, self.recorder = self.recorder, None
+        if recorder is not None:
+            with contextlib.suppress(OSError):
+                os.close(recorder.fd)
+        where = recorder.path if recorder is not None else "the recording"
+        self.stats.record_error = f"{where}: {exc.strerror or exc}"
 
     def _go_safe(self, t: float, faults: int, x: tuple[float, float, float] | None = None) -> None:
         """Cables to t_min now; the force ramps in again afterwards."""
