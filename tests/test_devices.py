@@ -143,6 +143,22 @@ def test_a_frame_that_arrives_while_the_host_is_held_up_is_not_late_forever():
 
 
 @pytest.mark.slow
+def test_a_udp_socket_that_cannot_receive_ends_the_link_with_a_reason():
+    """A closed socket under the transport: receive returns (it used to retry forever) and
+    the device reports the link lost, naming the error."""
+    scene = load_scene(WALL)
+    device_side, address = UdpTransport.listen(parse_device_uri("udp://127.0.0.1:0"))
+    transport = UdpTransport.connect(parse_device_uri(address))
+    transport.sock.close()
+    assert transport.receive() == []
+    assert transport.error.startswith("receiving failed (Bad file descriptor")
+    device = LinkDevice(transport, address, scene.geometry, scene.hardware, scene.limits)
+    device.read()
+    assert not device.status.link_ok
+    assert "receiving failed" in device.status.message
+    device_side.close()
+
+
 def test_driver_against_the_emulator_over_udp(emulator, tmp_path):
     emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL, "--script", "push")
     out = tmp_path / "run.csv"

@@ -36,7 +36,11 @@ def check_udp(uri: DeviceURI) -> None:
 
 
 class UdpTransport:
-    """One frame per datagram to a fixed peer (host side) or to whoever spoke last (device)."""
+    """One frame per datagram to a fixed peer (host side) or to whoever spoke last (device).
+
+    A port-unreachable answer (the peer not listening) is skipped; any other receive error
+    (the socket closed under it, say) ends the transport: `error` says what failed and
+    `LinkDevice` reports the link lost, instead of retrying forever."""
 
     name = "udp"
 
@@ -82,8 +86,11 @@ class UdpTransport:
                 data, sender = self.sock.recvfrom(2048)
             except (BlockingIOError, InterruptedError):
                 break
-            except OSError:  # ICMP port unreachable from a dead peer
+            except ConnectionRefusedError:  # ICMP port unreachable from a dead peer: one each
                 continue
+            except OSError as exc:  # a socket that cannot receive again: the link ends
+                self.error = f"receiving failed ({exc.strerror or exc})"
+                break
             try:
                 frames.append(decode(data))
             except FrameError:
