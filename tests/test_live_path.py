@@ -4,6 +4,7 @@ servo process that never runs without its parent, and a short link gap that is n
 
 import os
 import random
+import re
 import resource
 import signal
 import socket
@@ -17,7 +18,7 @@ from webpage import wait_for
 
 from tchi_web.app.viewer import free_port
 from tchi_web.devices.protocol import Sample, Status, decode
-from tchi_web.devices.recording import read_recording
+from tchi_web.devices.recording import read_notes, read_recording
 from tchi_web.haptics.scene import SCENES
 
 WALL = str(SCENES / "wall.toml")
@@ -181,3 +182,31 @@ def test_a_serve_whose_recording_fails_says_so_and_serves_on(tmp_path):
     assert proc.returncode == 0, err
     (recording,) = tmp_path.glob("*.tchi")
     assert len(read_recording(recording)) > 1000
+
+
+def test_a_force_held_off_by_the_ramp_says_why(tmp_path):
+    """A finger that starts 25 mm inside the wall gets no force (the ramp waits for under
+    1 N, which is right), and now ``run`` says so: in its summary, its JSON and the
+    recording's notes."""
+    scene = tmp_path / "deep.toml"
+    scene.write_text(
+        (SCENES / "wall.toml").read_text().replace("start = [-0.35, 0.30, -0.30]",
+                                                   "start = [-0.35, 0.425, -0.30]")
+    )  # fmt: skip
+    out = tmp_path / "deep.tchi"
+    rc, stdout, err = finish(
+        tchi("run", "--device", "sim", "--scene", str(scene), "--duration", "1", "--out",
+             str(out), "--json"), timeout=120,
+    )  # fmt: skip
+    assert rc == 0, err
+    stats = last_json(stdout)
+    assert stats["held_off_s"] == pytest.approx(1.0, abs=0.01)
+    said = re.fullmatch(
+        r"force held off: finger (\d+) mm inside wall at start \(8\.0 N asked; the force ramps "
+        r"in once it is under 1 N\); back out",
+        stats["held_off"],
+    )
+    assert said and 20 <= int(said[1]) <= 26, stats["held_off"]  # it sinks in a little
+    assert stats["held_off"] in stdout.splitlines()[-2]
+    (note,) = [n for n in read_notes(out) if n["kind"] == "held off"]
+    assert note["t"] < 0.01 and note["end_t"] > 0.98 and note["text"] == stats["held_off"]

@@ -208,6 +208,7 @@ class Readout:
             f"{timing}  \npriority {st.priority or '?'}; stale samples {st.stale}; "
             f"link {'LOST' if st.link_lost else 'ok'}; faults "
             f"{', '.join(st.faults) or 'none'}; recoveries {st.recoveries}"
+            + (f"  \n{st.held_off} ({st.held_off_s:.1f} s)" if st.held_off_s > 0 else "")
         )
 
 

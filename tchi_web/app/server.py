@@ -41,6 +41,8 @@ if TYPE_CHECKING:
 __all__ = ["TchiApp"]
 
 READOUT_HZ = 5.0
+HELD_OFF_NOTE_S = 0.25
+"""A force held off by the ramp-in this long (s) is said in every browser and noted."""
 PLOT_HZ = 2.0
 
 
@@ -120,6 +122,8 @@ class TchiApp:
             target=self._publish_forever, name="tchi-publish", daemon=True
         )
         self._last_faults = ""
+        self._held_off_s = 0.0  # the loop's held-off time at the last check, s
+        self._holding = False  # a hold said in the browsers, still under way
         self._errors: set[str] = set()
 
     @property
@@ -303,6 +307,14 @@ class TchiApp:
         if note is not None:
             self.notify_all(*note)
         self._last_faults = faults
+        held = stats.held_off_s
+        state = self.station.loop.state
+        holding = held > self._held_off_s and state is not None and state.gain == 0.0
+        if holding and not self._holding and held >= HELD_OFF_NOTE_S:
+            self.notify_all("Force held off", stats.held_off, "yellow")
+            self.station.note("held off", stats.held_off)
+        self._holding = holding and (self._holding or held >= HELD_OFF_NOTE_S)
+        self._held_off_s = held
         failed = self.station.check_recording()
         if failed:
             self.notify_all("Recording stopped", f"{failed}; the servo loop runs on")

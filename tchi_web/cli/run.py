@@ -128,10 +128,21 @@ def run(args: argparse.Namespace) -> int:
         if args.duration is None:
             args.duration = duration
     device = open_device(args.device, scene, rate_hz=args.rate)
+    if lead is not None:
+        target = lead(0.0)
+    loop = ServoLoop(
+        device,
+        scene,
+        mode=mode,
+        rate_hz=args.rate,
+        target=target,
+        path=lead,
+        fault_limit=args.fault_limit,
+    )
     device.open()  # the device's record adopted now, so that the header below holds it
     recorder = None
     if args.out is not None:
-        recorder = Recorder.for_output(
+        loop.recorder = recorder = Recorder.for_output(
             args.out,
             objects=[o.name for o in scene.objects],
             meta=scene_meta(
@@ -143,18 +154,6 @@ def run(args: argparse.Namespace) -> int:
                 device_info=_info_dict(device),
             ),
         )
-    if lead is not None:
-        target = lead(0.0)
-    loop = ServoLoop(
-        device,
-        scene,
-        mode=mode,
-        rate_hz=args.rate,
-        target=target,
-        recorder=recorder,
-        path=lead,
-        fault_limit=args.fault_limit,
-    )
     unrendered: list[tuple[float, float]] = []
     watch: Callable[[ServoLoop], None] | None = None
     if lead is not None:  # note the stretches the feasibility filter could not render
@@ -201,6 +200,8 @@ def run(args: argparse.Namespace) -> int:
             recorder.close()
     kept = recorder if recorder is not None and loop.recorder is recorder else None
     if kept is not None and kept.csv is None:  # the playback's stretches, for the viewer
+        for a, b in loop.held_off_spans:
+            add_note(kept.path, a, "held off", stats.held_off, end_t=b)
         for a, b in unrendered:
             text = f"not rendered as asked for {1e3 * (b - a):.0f} ms"
             add_note(kept.path, a, "unrendered", text, end_t=b)
@@ -221,6 +222,8 @@ def run(args: argparse.Namespace) -> int:
         f" {stats.over_2ms} periods over 2 ms, {stats.stale} stale samples, "
         f"{stats.recoveries} recoveries from device faults"
     )
+    if stats.held_off_s > 0:
+        print(f"{stats.held_off} (for {stats.held_off_s:.3f} s in all)")
     if args.json:
         print(json.dumps(summary))
     if stats.gave_up:

@@ -20,6 +20,7 @@ offers the parts of `ServoLoop` the app uses:
 from __future__ import annotations
 
 import importlib
+import math
 import multiprocessing as mp
 import os
 import queue
@@ -49,7 +50,7 @@ from tchi_web.devices.recording import (
 )
 from tchi_web.devices.registry import DeviceError, open_device, parse_device_uri
 from tchi_web.devices.registry import extension_modules as device_extensions
-from tchi_web.devices.servo import LoopStats, ServoLoop
+from tchi_web.devices.servo import LoopStats, ServoLoop, held_off_message
 from tchi_web.haptics.objects import extension_modules as object_extensions
 from tchi_web.haptics.render import Region
 from tchi_web.haptics.scene import (
@@ -97,6 +98,7 @@ STATE_DTYPE = np.dtype(
         ("link_lost", "u1"),
         ("fifo", "u1"),
         ("recoveries", "<u8"),
+        ("held_off_s", "<f8"),
         ("running", "u1"),
         ("path_m", "<f8"),
         ("peak_n", "<f8"),
@@ -435,6 +437,7 @@ def _child(
             st.link_lost,
             priority_granted(st.priority),
             st.recoveries,
+            st.held_off_s,
             running,
             metrics.path_m,
             metrics.peak_n,
@@ -633,6 +636,17 @@ class LoopProcess:
         if r is None:
             return LoopStats(link_lost=lost, message=self._message if lost else "")
         faults = int(r["faults"])
+        held_off_s = float(r["held_off_s"])
+        held_off = ""
+        if held_off_s > 0:
+            code = int(r["object"])
+            desired = math.hypot(float(r["fd_x"]), float(r["fd_y"]), float(r["fd_z"]))
+            held_off = held_off_message(
+                float(r["depth"]),
+                self._objects[code] if code < len(self._objects) else "",
+                desired,
+                int(r["recoveries"]) == 0 and not faults,
+            )
         return LoopStats(
             ticks=int(r["ticks"]),
             missed=int(r["missed"]),
@@ -642,6 +656,8 @@ class LoopProcess:
             message=self._message if lost else "",
             priority="SCHED_FIFO" if r["fifo"] else "normal",
             recoveries=int(r["recoveries"]),
+            held_off_s=held_off_s,
+            held_off=held_off,
         )
 
     def _ended(self) -> str:

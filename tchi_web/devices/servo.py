@@ -58,7 +58,7 @@ from tchi_web.devices.recording import MODES, Mode, Recorder, TickState
 from tchi_web.haptics.render import Contact, Region
 from tchi_web.haptics.scene import HapticPipeline, HapticStep, Scene, render_force
 
-__all__ = ["LoopStats", "ServoLoop"]
+__all__ = ["LoopStats", "ServoLoop", "held_off_message"]
 
 STAGES: tuple[str, ...] = ("read", "kinematics", "contact", "map", "command", "record")
 RATE_RANGE_HZ = (10.0, 20000.0)
@@ -115,6 +115,11 @@ class LoopStats:
     ramped in)."""
     bridged: int = 0
     """Short gaps of stale samples the force came back from within `RESUME_S` (`Gap`)."""
+    held_off_s: float = field(default=0.0, metadata=_rounded(3))
+    """How long the ramp-in held a contact force off (s): the finger was pressing more than
+    `RAMP_BELOW_N` into an object when the force was to come in."""
+    held_off: str = ""
+    """Why, the last time ("force held off: finger 25 mm inside wall at start; back out")."""
     record_error: str = ""
     """Why the recording stopped (a full disk, a folder removed); "" while it records. The loop
     runs on; the rows written before stay readable."""
@@ -136,6 +141,17 @@ class LoopStats:
                 )
             out[f.name] = value
         return out
+
+
+def held_off_message(
+    depth_m: float, name: str, force_n: float, at_start: bool, below_n: float = RAMP_BELOW_N
+) -> str:
+    """Why the ramp-in holds the force off, for a user."""
+    when = " at start" if at_start else ""
+    return (
+        f"force held off: finger {1e3 * depth_m:.0f} mm inside {name or 'an object'}{when} "
+        f"({force_n:.1f} N asked; the force ramps in once it is under {below_n:g} N); back out"
+    )
 
 
 @dataclass
@@ -279,6 +295,7 @@ class ServoLoop:
         self._pending_regions: tuple[Region, ...] | None = None
         self._spin_s = spin_margin_s("normal")
         self.recovery = Recovery(fault_limit, fault_window_s)
+        self.held_off_spans: list[tuple[float, float]] = []  # s from the start: (from, to)
 
     @property
     def safe_tensions(self) -> tuple[float, float, float]:
@@ -545,8 +562,23 @@ class ServoLoop:
             )
         self._last_x = x
         gain = self._ramp(contact_force)  # only contact can slam a finger; guidance ramps in
+        if not self._armed:
+            self._held_off(contact_force, deepest, name)
         commanded = (gain * desired[0], gain * desired[1], gain * desired[2])
         return desired, commanded, gain, deepest, name
+
+    def _held_off(self, force_n: float, deepest: Contact | None, name: str) -> None:
+        """The ramp-in waits: count it, note when (`held_off_spans`) and say why."""
+        t = self.stats.ticks * self.period
+        self.stats.held_off_s += self.period
+        spans = self.held_off_spans
+        if spans and t - spans[-1][1] < 2.5 * self.period:
+            spans[-1] = (spans[-1][0], t)
+        else:
+            spans.append((t, t))
+        depth = deepest.depth if deepest is not None else 0.0
+        at_start = self.recovery.recoveries == 0 and not self.stats.faults
+        self.stats.held_off = held_off_message(depth, name, force_n, at_start, self.ramp_below)
 
     def _publish(self, tick: TickState) -> None:
         """The tick is done: the latest state, the recorder and every observer."""
