@@ -291,6 +291,8 @@ class TchiApp:
     def _check_faults(self) -> None:
         """A notification to every page when the device faults, and when the loop has
         recovered from it (ENABLE, then the force ramps in again)."""
+        if self._stop.is_set():  # the app stops the loop itself: nothing to tell
+            return
         stats = self.station.loop.stats
         faults = ", ".join(stats.faults) + (" link lost" if stats.link_lost else "")
         note = None
