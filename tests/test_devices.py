@@ -279,24 +279,23 @@ class LossyRelay(threading.Thread):
                 self.sock.sendto(*self.held.pop())
 
 
+def run_through(relay: LossyRelay, *args: str):
+    """``tchi-web run --json`` on the wall through ``relay`` (started here, stopped after)."""
+    relay.start()
+    try:
+        return finish(
+            tchi("run", "--device", f"udp://127.0.0.1:{relay.port}", "--scene", WALL, *args,
+                 "--json")
+        )  # fmt: skip
+    finally:
+        relay.stop.set()
+
+
 @pytest.mark.slow
 def test_a_lossy_corrupting_link_is_survived_and_counted(emulator):
     emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL, "--script", "push")
     relay = LossyRelay(emu.port)
-    relay.start()
-    rc, stdout, err = finish(
-        tchi(
-            "run",
-            "--device",
-            f"udp://127.0.0.1:{relay.port}",
-            "--scene",
-            WALL,
-            "--duration",
-            "2",
-            "--json",
-        )
-    )
-    relay.stop.set()
+    rc, stdout, err = run_through(relay, "--duration", "2")
     assert rc == 0, err
     link = last_json(stdout)["link"]
     assert link["lost"] > 100 and link["corrupt"] > 10 and link["reordered"] > 10
@@ -313,23 +312,8 @@ def test_a_short_gap_is_not_a_fault(emulator, tmp_path):
     to fall under 1 N, most of them did), and every tension stays inside the limits."""
     emu = emulator("--listen", "udp://127.0.0.1:0", "--scene", WALL, "--script", "push")
     relay = LossyRelay(emu.port, drop=0.10, flip=0.02, duplicate=0.02, reorder=0.03, burst=(200, 4))
-    relay.start()
     rec = tmp_path / "lossy.tchi"
-    rc, stdout, err = finish(
-        tchi(
-            "run",
-            "--device",
-            f"udp://127.0.0.1:{relay.port}",
-            "--scene",
-            WALL,
-            "--duration",
-            "3",
-            "--out",
-            str(rec),
-            "--json",
-        )
-    )
-    relay.stop.set()
+    rc, stdout, err = run_through(relay, "--duration", "3", "--out", str(rec))
     assert rc == 0, err
     stats = last_json(stdout)
     assert stats["link"]["lost"] > 100 and relay.counts["bursts"] >= 10
