@@ -19,7 +19,7 @@ from webpage import wait_for
 
 from tchi_web.app.viewer import free_port
 from tchi_web.devices.protocol import Sample, Status, decode
-from tchi_web.devices.recording import read_notes, read_recording
+from tchi_web.devices.recording import ROW_DTYPE, read_notes, read_recording
 from tchi_web.haptics.scene import SCENES
 
 WALL = str(SCENES / "wall.toml")
@@ -158,7 +158,7 @@ def test_a_run_whose_recording_fails_runs_on_and_exits_5_with_one_line(tmp_path)
     assert len(lines) == 1 and "recording stopped" in lines[0] and "File too large" in lines[0]
     assert last_json(stdout)["ticks"] >= 2900  # the loop ran on to the end
     rec = read_recording(out)
-    assert 500 < len(rec) <= 200_000 // 171
+    assert 500 < len(rec) <= 200_000 // ROW_DTYPE.itemsize
 
 
 def test_a_recording_whose_folder_is_removed_stops_and_says_so(tmp_path):

@@ -18,7 +18,7 @@ from tchi_web.core import TchiError
 from tchi_web.design import Design, Task, evaluate
 from tchi_web.devices import ServoLoop, open_device
 from tchi_web.devices.process import LoopProcess, ResetMetrics
-from tchi_web.devices.recording import Retention, prune_recordings, read_recording
+from tchi_web.devices.recording import ROW_DTYPE, Retention, prune_recordings, read_recording
 from tchi_web.haptics import SCENES, load_scene
 from tchi_web.haptics.scene import TOUCH_RADIUS_M, ContactMetrics
 
@@ -217,7 +217,7 @@ def test_a_station_holds_its_recordings_folder_to_the_retention(tmp_path):
         wait_for(lambda: station.loop.stats.ticks > ticks + 100, what="the loop running on")
     finally:
         station.stop()
-    assert len(read_recording(recording)) > 300_000 // 171 - 100
+    assert len(read_recording(recording)) > 300_000 // ROW_DTYPE.itemsize - 100
 
 
 def test_the_design_panel_follows_the_device_and_saves_the_report(make_app):

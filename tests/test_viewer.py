@@ -76,7 +76,7 @@ def test_a_file_cut_mid_row_opens_without_its_partial_row_and_says_so(tmp_path, 
         f.write(b"\x01" * 50)  # a crash half way through a row
     rec = read_recording(path)
     assert len(rec) == 100 and rec.dropped_bytes == 50
-    assert "cut short" in rec.warning and "50 of 171 bytes" in rec.warning
+    assert "cut short" in rec.warning and f"50 of {ROW_DTYPE.itemsize} bytes" in rec.warning
     run = cli("export", str(path), "--csv", str(tmp_path / "cut.csv"))
     assert run.rc == 0 and "cut short" in run.err and run.out.startswith("100 rows")
 
@@ -85,11 +85,14 @@ def test_a_file_cut_mid_row_opens_without_its_partial_row_and_says_so(tmp_path, 
     ("content", "problem"),
     [
         (b"PK\x03\x04 a zip file", "not a tchi-web recording"),
-        (b"TCHIREC2" + struct.pack("<I", 2) + b"{}", "version '2'; this tchi-web reads version 1"),
+        (
+            b"TCHIREC3" + struct.pack("<I", 2) + b"{}",
+            "version 3; this tchi-web reads versions 1 and 2",
+        ),
         (b"TCHIREC1" + struct.pack("<I", 500) + b'{"columns":', "header is cut short (11 of 500"),
         (b"TCHIREC1" + struct.pack("<I", 9) + b"{not json", "header is damaged"),
         (b"TCHIREC1" + struct.pack("<I", 17) + b'{"columns": ["t"]', "header is damaged"),
-        (b"TCHIREC1" + struct.pack("<I", 17) + b'{"columns":["t"]}', "columns are not this"),
+        (b"TCHIREC1" + struct.pack("<I", 17) + b'{"columns":["t"]}', "columns are not version 1's"),
         (b"TCHIREC", "header is cut short"),
         (b"", "the file is empty"),
         (b"TCHIRECX" + struct.pack("<I", 2) + b"{}", "not a tchi-web recording"),

@@ -129,6 +129,7 @@ class Host(Protocol):
     3D scene, and the actions that touch viser."""
 
     station: Station
+    fingers: list[Station]
     view: SceneView
 
     def refuse(self, event: viser.GuiEvent) -> bool:
@@ -145,7 +146,7 @@ class Host(Protocol):
         """Unlock the instructor role for ``client`` if ``token`` is right."""
         ...
 
-    def set_fingertip(self, position: VecLike) -> None: ...
+    def set_fingertip(self, position: VecLike, station: Station | None = None) -> None: ...
 
     def set_arrow_scale(self, m_per_n: float) -> None: ...
 
@@ -171,8 +172,9 @@ class Readout:
     """What the panels show at one read-out instant; each text is computed once per
     read-out, however many browsers show it."""
 
-    def __init__(self, station: Station, display: Display):
+    def __init__(self, station: Station, display: Display, fingers: Sequence[Station] = ()):
         self.station, self.display = station, display
+        self.fingers = list(fingers)
 
     @cached_property
     def force_text(self) -> str:
@@ -236,10 +238,16 @@ class Panel(ABC):
 
     title: ClassVar[str]
     expanded: ClassVar[bool] = True
+    per_device: ClassVar[bool] = False
+    """With several devices, one of these panels per device (titled "Force: left thumb")."""
 
-    def __init__(self, host: Host, client: viser.ClientHandle):
-        self.host, self.station, self.client = host, host.station, client
+    def __init__(self, host: Host, client: viser.ClientHandle, station: Station | None = None):
+        self.host, self.client = host, client
+        self.station = station or host.station
+        """The device's station the panel shows (the first device's unless `per_device`)."""
         self.controls: list[Any] = []
+        if self.per_device and len(getattr(host, "fingers", ())) > 1:
+            self.title = f"{type(self).title}: {self.station.name}"  # type: ignore[misc]
 
     def build(self) -> None:
         """Add the folder and its widgets; lock the controls until the role is unlocked."""
@@ -303,6 +311,7 @@ class DevicePanel(Panel):
     """The device's parameters: base lengths, tension limits, pulley radius."""
 
     title = "Device"
+    per_device = True
 
     def add(self, gui: viser.GuiApi) -> None:
         g, lim, hw = (
@@ -352,6 +361,7 @@ class FingertipPanel(Panel):
     """Where the fingertip is and what drives it; the instructor moves the hand."""
 
     title = "Fingertip"
+    per_device = True
 
     def add(self, gui: viser.GuiApi) -> None:
         script = self.station.script
@@ -368,7 +378,7 @@ class FingertipPanel(Panel):
     def _moved(self, event: viser.GuiEvent) -> None:
         if self.refused(event):
             return
-        self.host.set_fingertip(self.position.value)
+        self.host.set_fingertip(self.position.value, self.station)
 
     def _resume(self, event: viser.GuiEvent) -> None:
         if self.refused(event):
@@ -385,6 +395,7 @@ class ForcePanel(Panel):
     """The desired force (contact or typed), the strategy, and the feasibility read-out."""
 
     title = "Force"
+    per_device = True
 
     def add(self, gui: viser.GuiApi) -> None:
         station = self.station
@@ -472,6 +483,7 @@ class PlotsPanel(Panel):
     """The paper's Figure 7 panels, live: position, rendered force and tensions."""
 
     title = "Plots (last 5 s)"  # open: a chart laid out in a closed folder stays empty
+    per_device = True
     SERIES: ClassVar[tuple[tuple[str, tuple[str, str, str]], ...]] = (
         ("Fingertip position (m)", ("x", "y", "z")),
         ("Rendered force (N)", ("fx", "fy", "fz")),
@@ -705,6 +717,7 @@ class LoopPanel(Panel):
     """The servo loop's health: rate, jitter, stale samples, link, faults."""
 
     title = "Loop"
+    per_device = True
 
     def add(self, gui: viser.GuiApi) -> None:
         self.text = gui.add_markdown("starting...")

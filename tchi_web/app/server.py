@@ -21,6 +21,7 @@ import traceback
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -52,6 +53,16 @@ FAREWELL_S = 0.3
 closes their connections, s."""
 RETENTION_CHECK_S = 10.0
 """The recordings folder is held to the retention this often, s (`Station.check_retention`)."""
+
+
+@dataclass
+class _FaultWatch:
+    """What the pages were last told of one device: its faults, its held-off time (s) and
+    whether a hold is under way."""
+
+    faults: str = ""
+    held_off_s: float = 0.0
+    holding: bool = False
 
 
 class TchiApp:
@@ -114,15 +125,22 @@ class TchiApp:
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.gui.configure_theme(titlebar_content=None, control_width="large")
         st = self.station
+        self.fingers = st.fingers
+        """Every device's station, the lead's (`station`) first: one on most scenes."""
+        several = len(self.fingers) > 1
         self.view = SceneView(
             self.server,
-            st.scene,
+            st.world if several else st.scene,
             draggable=st.simulated,
             show_force_set=st.show_force_set,
             lighting=lighting,
+            devices=[f.scene for f in self.fingers] if several else None,
         )
-        if self.view.target is not None:
-            self.view.target.on_update(self._target_moved)
+        for finger, nodes in zip(self.fingers, self.view.devices, strict=True):
+            if nodes.target is not None:
+                nodes.target.on_update(lambda event, f=finger: self._target_moved(event, f))
+        for k, finger in enumerate(self.fingers[1:], start=1):
+            finger.subscribe(lambda change, k=k: self._finger_changed(k, change))
         self.trainer = None if store is None else Trainer(self, store, method=method)
         st.subscribe(self._changed)
         self.server.on_client_connect(self._client_connected)
@@ -132,9 +150,7 @@ class TchiApp:
         self._publisher = threading.Thread(
             target=self._publish_forever, name="tchi-publish", daemon=True
         )
-        self._last_faults = ""
-        self._held_off_s = 0.0  # the loop's held-off time at the last check, s
-        self._holding = False  # a hold said in the browsers, still under way
+        self._watch = [_FaultWatch() for _ in self.fingers]  # what each device last told
         self._retained_at = time.monotonic()  # when the retention was last checked, s
         self._errors: set[str] = set()
 
@@ -224,11 +240,27 @@ class TchiApp:
         else:
             self.sync_widgets()
 
-    def set_fingertip(self, position: VecLike) -> None:
-        """Where the simulated user's hand takes the finger, m (the gizmo follows)."""
-        self.station.set_fingertip(position)
-        if self.view.target is not None:
-            self.view.target.position = (float(position[0]), float(position[1]), float(position[2]))
+    def _finger_changed(self, k: int, change: Change) -> None:
+        """A change of another device's station: its own nodes, and the widgets."""
+        if self._stop.is_set():
+            return
+        finger, nodes = self.fingers[k], self.view.devices[k]
+        with self.lock:
+            if change == "geometry":
+                nodes.set_geometry(finger.scene.geometry)
+            elif change == "force_set":
+                nodes.show_force_set(finger.show_force_set)
+        if change == "settings":
+            self.sync_widgets()
+
+    def set_fingertip(self, position: VecLike, station: Station | None = None) -> None:
+        """Where the simulated user's hand takes a finger (the first device's unless
+        ``station`` says), m (its gizmo follows)."""
+        station = station or self.station
+        station.set_fingertip(position)
+        target = self.view.devices[self.fingers.index(station)].target
+        if target is not None:
+            target.position = (float(position[0]), float(position[1]), float(position[2]))
 
     def set_arrow_scale(self, m_per_n: float) -> None:
         """Draw forces ``m_per_n`` metres per newton in every browser."""
@@ -317,53 +349,71 @@ class TchiApp:
     def _publish_once(self, k: int) -> None:
         st = self.station
         with self.lock:
-            d = st.compute_display()
+            shown = [finger.compute_display() for finger in self.fingers]
             with self.server.atomic():
-                self.view.update(d)
-            st.shown(d)
+                for device, d in enumerate(shown):
+                    self.view.update(d, device)
+            for finger, d in zip(self.fingers, shown, strict=True):
+                finger.shown(d)
             self.published += 1
             state = st.loop.state
             if self.trainer is not None and state is not None:
                 self.trainer.tick(state.step)
         if k % max(1, round(self.update_hz / READOUT_HZ)) == 0:
-            readout = Readout(st, d)
+            readouts = {
+                id(f): Readout(f, d, self.fingers) for f, d in zip(self.fingers, shown, strict=True)
+            }
             for panel in self._all_panels():
-                panel.update(readout)
+                panel.update(readouts[id(panel.station)])
         if k % max(1, round(self.update_hz / PLOT_HZ)) == 0:
-            history = st.history
+            histories = {id(f): f.history for f in self.fingers}
             for panel in self._all_panels():
-                panel.plot(history)
-        self._check_faults()
+                panel.plot(histories[id(panel.station)])
+        for finger, watch in zip(self.fingers, self._watch, strict=True):
+            self._check_faults(finger, watch)
+        self._check_recording()
 
-    def _check_faults(self) -> None:
-        """A notification to every page when the device faults, and when the loop has
-        recovered from it (ENABLE, then the force ramps in again)."""
+    def _check_faults(self, finger: Station, watch: _FaultWatch) -> None:
+        """A notification to every page when a device faults, and when the loop has
+        recovered from it (ENABLE, then the force ramps in again); with several devices the
+        title names the device."""
         if self._stop.is_set():  # the app stops the loop itself: nothing to tell
             return
-        stats = self.station.loop.stats
+        stats = finger.loop.stats
         faults = ", ".join(stats.faults) + (" link lost" if stats.link_lost else "")
+        whose = f" ({finger.name})" if len(self.fingers) > 1 else ""
         note = None
-        if faults and faults != self._last_faults:
-            note = ("Device fault", f"{faults}: cables at t_min", "red")
-        elif not faults and self._last_faults and not stats.link_lost:
+        if faults and faults != watch.faults:
+            note = (f"Device fault{whose}", f"{faults}: cables at t_min", "red")
+        elif not faults and watch.faults and not stats.link_lost:
             note = (
-                "Device recovered",
+                f"Device recovered{whose}",
                 f"the force ramps in again (recovery {stats.recoveries} of this session)",
                 "green",
             )
-        if stats.link_lost and faults != self._last_faults:
+        if stats.link_lost and faults != watch.faults:
+            if finger is not self.station:  # the first device's watch says it, once
+                watch.faults = faults
+                return
             note = ("Device stopped", f"{stats.message}: cables at t_min", "red")
         if note is not None:
             self.notify_all(*note)
-        self._last_faults = faults
+        watch.faults = faults
         held = stats.held_off_s
-        state = self.station.loop.state
-        holding = held > self._held_off_s and state is not None and state.gain == 0.0
-        if holding and not self._holding and held >= HELD_OFF_NOTE_S:
-            self.notify_all("Force held off", stats.held_off, "yellow")
-            self.station.note("held off", stats.held_off)
-        self._holding = holding and (self._holding or held >= HELD_OFF_NOTE_S)
-        self._held_off_s = held
+        state = finger.loop.state
+        holding = held > watch.held_off_s and state is not None and state.gain == 0.0
+        if holding and not watch.holding and held >= HELD_OFF_NOTE_S:
+            self.notify_all(f"Force held off{whose}", stats.held_off, "yellow")
+            self.station.note(
+                "held off", f"{finger.name}: {stats.held_off}" if whose else stats.held_off
+            )
+        watch.holding = holding and (watch.holding or held >= HELD_OFF_NOTE_S)
+        watch.held_off_s = held
+
+    def _check_recording(self) -> None:
+        """The recording's failure and the retention, said in every page."""
+        if self._stop.is_set():
+            return
         failed = self.station.check_recording()
         if not failed and time.monotonic() - self._retained_at >= RETENTION_CHECK_S:
             self._retained_at = time.monotonic()
@@ -382,7 +432,16 @@ class TchiApp:
             return [panel for panels in self.panels.values() for panel in panels]
 
     def _client_connected(self, client: viser.ClientHandle) -> None:
-        panels = [cls(self, client) for cls in self.panel_classes]
+        several = len(self.fingers) > 1
+        panels = [
+            panel
+            for cls in self.panel_classes
+            for panel in (
+                [cls(self, client, finger) for finger in self.fingers]
+                if cls.per_device and several
+                else [cls(self, client)]
+            )
+        ]
         for panel in panels:
             panel.build()
         with self.lock:
@@ -432,8 +491,9 @@ class TchiApp:
         for panel in self._all_panels():
             panel.sync()
 
-    def _target_moved(self, event: Any) -> None:
-        """The simulated user's hand dragged in a page: instructors (or the student) only."""
+    def _target_moved(self, event: Any, finger: Station | None = None) -> None:
+        """A simulated user's hand dragged in a page: instructors (or the student) only."""
+        finger = finger or self.station
         if event.client is None:
             return
         trainer = self.trainer
@@ -445,6 +505,6 @@ class TchiApp:
                 color="yellow",
                 auto_close_seconds=3.0,
             )
-            event.target.position = tuple(self.station.loop.target)  # put the gizmo back
+            event.target.position = tuple(finger.loop.target)  # put the gizmo back
             return
-        self.station.set_fingertip(event.target.position)
+        finger.set_fingertip(event.target.position)

@@ -20,7 +20,7 @@ import secrets
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -56,6 +56,7 @@ from tchi_web.devices import (
 from tchi_web.devices.link import device_accepts
 from tchi_web.devices.process import (
     Effective,
+    LoopFinger,
     PlaceFinger,
     Record,
     SetGeometry,
@@ -154,19 +155,34 @@ class Station:
         self,
         scene_path: str | Path,
         *,
-        device: str | None = None,
+        device: str | Mapping[str, str] | None = None,
         mode: Mode = "force",
         instructor_token: str | None = None,
         record: bool = True,
         recordings: str | Path | None = None,
         retention: Retention | None = DEFAULT_RETENTION,
         history_rows: int = 200,
+        _lead: Station | None = None,
+        _index: int = 0,
     ):
-        self.scene: Scene = load_scene(scene_path)
-        if device is None:  # live from the start: the simulated student palpates the back
-            device = "sim?script=palpate" if self.scene.anatomy is not None else "sim"
+        world = load_scene(scene_path) if _lead is None else _lead.world
+        self.world: Scene = world
+        """The scene as loaded, every device in it (`Scene.devices`)."""
+        self.name = world.devices[_index].name
+        """This station's device, as the scene names it."""
+        several = len(world.devices) > 1
+        self.scene: Scene = world.for_device(self.name) if several else world
+        default = "sim?script=palpate" if world.anatomy is not None else "sim"
+        if device is None or isinstance(device, str):  # every device the same kind
+            uris = {d.name: device or default for d in world.devices}
+        else:
+            uris = {d.name: device.get(d.name, default) for d in world.devices}
+        device = uris[self.name]
         uri = parse_device_uri(device)
         self.device = device
+        self.lead = _lead or self
+        """The station of the scene's first device: it owns the servo process, the roles and
+        the recording of every device."""
         self.simulated = uri.scheme == "sim"
         self.script = uri.options.get("script", "hold") if self.simulated else None
         self.mode: Mode = mode
@@ -177,15 +193,23 @@ class Station:
         self.pruned: list[Path] = []  # the old recordings the retention deleted, oldest first
         self.device_info: DeviceInfo | None = None  # the device's record, once started
         self.record_error = ""  # why the last recording stopped on its own ("" if none did)
-        self._record_at_start = record
-        self.loop = LoopProcess(
-            self.scene.path or scene_path,
-            device,
-            mode=mode,
-            start=self.scene.start,
-            objects=[o.name for o in self.scene.objects],
-        )
-        self.lock = threading.RLock()  # guards the state below
+        self._record_at_start = record and _lead is None
+        self.loop: LoopProcess | LoopFinger
+        if _lead is None:
+            self.process = LoopProcess(
+                self.scene.path or scene_path,
+                uris if several else device,
+                mode=mode,
+                start=self.scene.start,
+                objects=[o.name for o in self.scene.objects],
+            )
+            self.loop = self.process
+            self.lock = threading.RLock()  # guards the state below (every device's)
+        else:
+            self.process = _lead.process
+            self.loop = self.process.finger(_index)
+            self.loop.target = tuple(float(c) for c in self.scene.start)  # type: ignore[assignment]
+            self.lock = _lead.lock
         demo = self.scene.demo_force
         self.force_source: ForceSource = "typed" if demo is not None else "contact"
         self.typed_force = np.zeros(3) if demo is None else np.asarray(demo, dtype=float)
@@ -201,6 +225,24 @@ class Station:
         self.show_design_margin = False  # the skin coloured by the design study's margin
         self._history: deque = deque(maxlen=history_rows)
         self._listeners: list[Callable[[Change], None]] = []
+        self.fingers: list[Station] = [self]
+        """Every device's station, this one (the lead's) first; only the lead's lists them."""
+        if _lead is None and several:
+            self.fingers += [
+                Station(
+                    scene_path,
+                    device=uris,
+                    mode=mode,
+                    instructor_token=self.token,
+                    record=False,
+                    recordings=self.recordings,
+                    retention=None,
+                    history_rows=history_rows,
+                    _lead=self,
+                    _index=k,
+                )
+                for k in range(1, len(world.devices))
+            ]
 
     # ------------------------------------------------------------- life
     def subscribe(self, listener: Callable[[Change], None]) -> None:
@@ -220,7 +262,8 @@ class Station:
         self.loop.start(cancelled=cancelled)
         if self.loop.effective is None:  # cancelled: nothing runs
             return ""
-        self._adopt(self.loop.effective)
+        for finger in self.fingers:
+            finger._adopt(finger.loop.effective)
         if self._record_at_start:
             try:
                 self.start_recording()
@@ -255,13 +298,19 @@ class Station:
             raise TchiError(f"cannot record into {self.recordings}: not writable")
         if self.retention is not None:  # room for the new one first
             self.pruned += prune_recordings(self.recordings, self.retention, keep=[path])
-        info = self.device_info
+        fingers = self.lead.fingers
+        several = len(fingers) > 1
+        infos = {
+            f.name: None if f.device_info is None else dataclasses.asdict(f.device_info)
+            for f in fingers
+        }
         meta = scene_meta(
-            self.scene,
-            device=self.device,
+            self.world,
+            views=[f.scene for f in fingers],
+            device=" ".join(f"{f.name}={f.device}" for f in fingers) if several else self.device,
             mode=self.mode,
             rate_hz=1.0 / self.loop.period,
-            device_info=None if info is None else dataclasses.asdict(info),
+            device_info=infos if several else infos[self.name],
         )
         with self.lock:
             self.loop.send(Record(str(path), meta))
@@ -592,17 +641,23 @@ class Station:
     # ------------------------------------------------------------- what is shown
     def compute_display(self) -> Display:
         """What the 3D scene shows now: the loop's latest tick, or the typed force mapped at
-        the fingertip (Examples 1-3), with its feasibility check and force set."""
+        the fingertip (Examples 1-3), with its feasibility check and force set. Positions and
+        forces are the world's; the check and the force set are in the device's frame {0}
+        (`SceneView` turns them into the world's for a placed device)."""
         st = self.loop.state
         scene = self.scene
+        placement = scene.placement
         step = None if st is None else st.step
         p = np.asarray(step.position if step is not None else scene.start, dtype=float)
+        at = placement.to_device(p)
         g, limits = scene.geometry, scene.limits
         if self.force_source == "typed":
             desired = self.typed_force.copy()
             try:
-                mapped = map_force(g, p, desired, limits, scene.strategy)
-                rendered, tensions = mapped.force, mapped.tensions
+                mapped = map_force(
+                    g, at, placement.to_device_vector(desired), limits, scene.strategy
+                )
+                rendered, tensions = placement.to_world_vector(mapped.force), mapped.tensions
             except TchiError:  # on the base plane
                 rendered, tensions = np.zeros(3), np.full(3, limits.t_min)
         elif step is not None:
@@ -611,8 +666,8 @@ class Station:
         else:
             desired, rendered, tensions = np.zeros(3), np.zeros(3), np.full(3, limits.t_min)
         try:
-            check = check_force(g, p, desired, limits)
-            force_set = available_force_set(g, p, limits) if self.show_force_set else None
+            check = check_force(g, at, placement.to_device_vector(desired), limits)
+            force_set = available_force_set(g, at, limits) if self.show_force_set else None
         except TchiError:  # on the base plane
             check, force_set = None, None
         return Display(p, desired, rendered, tensions, check, force_set)

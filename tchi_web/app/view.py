@@ -28,7 +28,7 @@ import numpy as np
 import viser
 
 from tchi_web.app.station import Display
-from tchi_web.core import Geometry, ParameterError, TensionLimits
+from tchi_web.core import THIMBLE_RADIUS_M, Geometry, ParameterError, TensionLimits
 from tchi_web.haptics.scene import Scene
 
 __all__ = [
@@ -60,8 +60,8 @@ TETRA_INSET = 0.02
 PROJECTION_PX = 3.0
 PROJECTION_MAX_M = 10.0
 """The projection line is drawn only when it meets y = 0 within this distance of P, m."""
-FINGERTIP_M = 0.011
-"""Radius of the thimble at the fingertip, m (a thimble is about 20 mm across)."""
+FINGERTIP_M = THIMBLE_RADIUS_M
+"""Radius of the thimble at the fingertip, m (the interference check's too)."""
 DEMO_FINGERTIP_M = 0.016
 """On scenes without the back (the paper's demos, seen whole from further away) it is drawn
 larger, so that it stays at least 12 px across."""
@@ -237,10 +237,12 @@ class SceneView:
         draggable: bool,
         show_force_set: bool = True,
         lighting: Lighting = "image",
+        devices: list[Scene] | None = None,
     ):
         """Draw into ``server``'s shared scene, or into one browser's own (a `ClientHandle`:
         the session viewer, where each browser plays its own recording), lit as ``lighting``
-        says (`Lighting`)."""
+        says (`Lighting`). ``devices``: each device's scene (`Scene.for_device`) when there
+        are several; each is drawn under ``/tchi/<name>`` (`node_prefix`)."""
         check_lighting(lighting)
         self.arrow_m_per_n = ARROW_M_PER_N if scene.anatomy is not None else DEMO_ARROW_M_PER_N
         self.default_view: View = "Student" if scene.anatomy is not None else "Device"
@@ -275,103 +277,35 @@ class SceneView:
         )
         self._draw_objects()
         self._draw_labels()
-        self._draw_base(scene.geometry)
-        p = scene.start
-        radius = FINGERTIP_M if scene.anatomy is not None else DEMO_FINGERTIP_M
-        self.fingertip = api.add_icosphere(
-            "/tchi/fingertip", radius=radius, color=(255, 200, 40), position=p
-        )
-        self.cables = api.add_line_segments(
-            "/tchi/cables",
-            self._cable_points(p),
-            np.array([[GREY] * 2] * 3),
-            thickness=CABLE_PX,
-            thickness_units="screen",
-        )
-        self.tetrahedron = api.add_mesh_simple(
-            "/tchi/tetrahedron",
-            self._tetra_vertices(p),
-            np.array([[0, 1, 2], [0, 3, 1], [1, 3, 2], [2, 3, 0]]),
-            color=(60, 100, 230),
-            opacity=0.10,
-            side="double",
-            cast_shadow=False,
-            receive_shadow=False,
-        )
-        zero = np.array([[p, p]])
-        api.add_frame("/tchi/force", show_axes=False)
-        self.desired = api.add_arrows(
-            "/tchi/force/desired",
-            zero,
-            ORANGE,
-            shaft_radius=0.0035,
-            head_radius=0.009,
-            head_length=0.018,
-        )
-        self.rendered = api.add_arrows(
-            "/tchi/force/rendered",
-            zero,
-            GREEN,
-            shaft_radius=0.0025,
-            head_radius=0.007,
-            head_length=0.015,
-        )
-        api.add_frame("/tchi/projection", show_axes=False)
-        self.projection_line = api.add_line_segments(
-            "/tchi/projection/line",
-            zero,
-            np.array([[RED, RED]]),
-            thickness=PROJECTION_PX,
-            thickness_units="screen",
-        )
-        self.projection_point = api.add_icosphere(
-            "/tchi/projection/point", radius=0.01, color=RED, position=(p[0], 0.0, p[2])
-        )
-        api.add_frame("/tchi/force_set", show_axes=False)
-        self.force_set_edges = api.add_line_segments(
-            "/tchi/force_set/edges",
-            np.repeat(zero, len(_BOX_EDGES), axis=0),
-            np.array([[(90, 90, 220)] * 2] * len(_BOX_EDGES)),
-            thickness=2.0,
-            thickness_units="screen",
-        )
-        self.force_set_ball = api.add_icosphere(
-            "/tchi/force_set/ball", radius=0.001, color=(90, 200, 255), opacity=0.35
-        )
-        self.force_set_edges.visible = self.force_set_ball.visible = show_force_set
-        self.target = None
-        if draggable:
-            self.target = api.add_transform_controls(
-                "/tchi/target", scale=0.05, disable_rotations=True, position=p
+        several = len(devices or ()) > 1
+        self.devices = [
+            DeviceNodes(
+                api,
+                view,
+                prefix=node_prefix(view.devices[0].name) if several else "/tchi",
+                draggable=draggable,
+                show_force_set=show_force_set,
+                radius=FINGERTIP_M if scene.anatomy is not None else DEMO_FINGERTIP_M,
+                label=view.devices[0].name if several else "",
             )
+            for view in (devices or [scene])
+        ]
+        """Each device's nodes, in the scene's order (one, under ``/tchi``, on most scenes)."""
+        first = self.devices[0]
+        self.fingertip, self.cables, self.tetrahedron = (
+            first.fingertip,
+            first.cables,
+            first.tetrahedron,
+        )
+        self.desired, self.rendered, self.target = first.desired, first.rendered, first.target
+        self.projection_line, self.projection_point = first.projection_line, first.projection_point
+        self.force_set_edges, self.force_set_ball = first.force_set_edges, first.force_set_ball
+        self.base, self.labels = first.base, first.labels
 
     # ------------------------------------------------------------------ static
-    def _draw_base(self, g: Geometry) -> None:
-        api = self.scene_api
-        self.base = api.add_line_segments(
-            "/tchi/base",
-            self._base_points(g),
-            np.array([[BLUE] * 2] * 3),
-            thickness=BASE_PX,
-            thickness_units="screen",
-        )
-        self.labels = [
-            api.add_label(f"/tchi/base/B{i + 1}", f"B{i + 1}", position=tuple(point))
-            for i, point in enumerate(g.base_points)
-        ]
-        api.add_frame("/tchi/base/frame", axes_length=0.08, axes_radius=0.0025)
-        api.add_label("/tchi/base/frame/label", "{0}", position=(0.03, 0.03, 0.03))
-
-    @staticmethod
-    def _base_points(g: Geometry) -> np.ndarray:
-        b = g.base_points
-        return np.array([[b[0], b[1]], [b[1], b[2]], [b[2], b[0]]])
-
     def set_geometry(self, g: Geometry) -> None:
-        """Move the base to new Lx, Lz (the nodes are updated, never re-created)."""
-        self.base.points = self._base_points(g)
-        for label, point in zip(self.labels, g.base_points, strict=True):
-            label.position = tuple(point)
+        """Move the first device's base to new Lx, Lz (`DeviceNodes.set_geometry`)."""
+        self.devices[0].set_geometry(g)
 
     def _draw_objects(self) -> None:
         """Every object's drawables (`SceneObject.drawables`), styled by their role."""
@@ -445,8 +379,8 @@ class SceneView:
         self.arrow_m_per_n = float(m_per_n)
 
     def show_force_set(self, shown: bool) -> None:
-        """Show or hide the available force set."""
-        self.force_set_edges.visible = self.force_set_ball.visible = shown
+        """Show or hide the first device's available force set."""
+        self.devices[0].show_force_set(shown)
 
     def see_through(self, on: bool) -> None:
         """Make the skin translucent and show what lies under it (the spine), or not."""
@@ -456,23 +390,164 @@ class SceneView:
             mesh.visible = on
 
     # ----------------------------------------------------------------- dynamic
+    def update(self, d: Display, device: int = 0) -> None:
+        """Move device number ``device``'s dynamic nodes to the display state (call inside
+        ``server.atomic()``), at the view's arrow scale."""
+        self.devices[device].update(d, self.arrow_m_per_n)
+
+
+def node_prefix(name: str) -> str:
+    """Where a device of several is drawn: ``/tchi/<name>``, spaces as underscores."""
+    return "/tchi/" + "_".join(name.split())
+
+
+class DeviceNodes:
+    """One device's nodes: its base, cables, fingertip, tetrahedron, forces, projection,
+    force set and (simulated) hand, under ``prefix``, drawn in the world (`Placement`)."""
+
+    def __init__(
+        self,
+        api: viser.SceneApi,
+        scene: Scene,
+        *,
+        prefix: str,
+        draggable: bool,
+        show_force_set: bool,
+        radius: float,
+        label: str = "",
+    ):
+        self.api, self.scene, self.prefix = api, scene, prefix
+        self.placement = scene.placement
+        self._draw_base(scene.geometry, label)
+        p = scene.start
+        self.fingertip = api.add_icosphere(
+            f"{prefix}/fingertip", radius=radius, color=(255, 200, 40), position=p
+        )
+        self.cables = api.add_line_segments(
+            f"{prefix}/cables",
+            self._cable_points(p),
+            np.array([[GREY] * 2] * 3),
+            thickness=CABLE_PX,
+            thickness_units="screen",
+        )
+        self.tetrahedron = api.add_mesh_simple(
+            f"{prefix}/tetrahedron",
+            self._tetra_vertices(p),
+            np.array([[0, 1, 2], [0, 3, 1], [1, 3, 2], [2, 3, 0]]),
+            color=(60, 100, 230),
+            opacity=0.10,
+            side="double",
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+        zero = np.array([[p, p]])
+        api.add_frame(f"{prefix}/force", show_axes=False)
+        self.desired = api.add_arrows(
+            f"{prefix}/force/desired",
+            zero,
+            ORANGE,
+            shaft_radius=0.0035,
+            head_radius=0.009,
+            head_length=0.018,
+        )
+        self.rendered = api.add_arrows(
+            f"{prefix}/force/rendered",
+            zero,
+            GREEN,
+            shaft_radius=0.0025,
+            head_radius=0.007,
+            head_length=0.015,
+        )
+        api.add_frame(f"{prefix}/projection", show_axes=False)
+        self.projection_line = api.add_line_segments(
+            f"{prefix}/projection/line",
+            zero,
+            np.array([[RED, RED]]),
+            thickness=PROJECTION_PX,
+            thickness_units="screen",
+        )
+        self.projection_point = api.add_icosphere(
+            f"{prefix}/projection/point",
+            radius=0.01,
+            color=RED,
+            position=tuple(self.placement.to_world(self.placement.to_device(p) * [1, 0, 1])),
+        )
+        api.add_frame(f"{prefix}/force_set", show_axes=False)
+        self.force_set_edges = api.add_line_segments(
+            f"{prefix}/force_set/edges",
+            np.repeat(zero, len(_BOX_EDGES), axis=0),
+            np.array([[(90, 90, 220)] * 2] * len(_BOX_EDGES)),
+            thickness=2.0,
+            thickness_units="screen",
+        )
+        self.force_set_ball = api.add_icosphere(
+            f"{prefix}/force_set/ball", radius=0.001, color=(90, 200, 255), opacity=0.35
+        )
+        self.force_set_edges.visible = self.force_set_ball.visible = show_force_set
+        self.target = None
+        if draggable:
+            self.target = api.add_transform_controls(
+                f"{prefix}/target", scale=0.05, disable_rotations=True, position=p
+            )
+
+    def _draw_base(self, g: Geometry, label: str) -> None:
+        api, prefix, placement = self.api, self.prefix, self.placement
+        self.base = api.add_line_segments(
+            f"{prefix}/base",
+            self._base_points(g),
+            np.array([[BLUE] * 2] * 3),
+            thickness=BASE_PX,
+            thickness_units="screen",
+        )
+        self.labels = [
+            api.add_label(f"{prefix}/base/B{i + 1}", f"B{i + 1}", position=tuple(point))
+            for i, point in enumerate(placement.base_points(g))
+        ]
+        yaw = placement.yaw_rad
+        api.add_frame(
+            f"{prefix}/base/frame",
+            axes_length=0.08,
+            axes_radius=0.0025,
+            position=placement.origin_m,
+            wxyz=(float(np.cos(yaw / 2)), 0.0, float(np.sin(yaw / 2)), 0.0),
+        )
+        text = "{0}" if not label else f"{{0}} {label}"
+        api.add_label(f"{prefix}/base/frame/label", text, position=(0.03, 0.03, 0.03))
+
+    def _base_points(self, g: Geometry) -> np.ndarray:
+        b = self.placement.base_points(g)
+        return np.array([[b[0], b[1]], [b[1], b[2]], [b[2], b[0]]])
+
+    def set_geometry(self, g: Geometry) -> None:
+        """Move the base to new Lx, Lz (the nodes are updated, never re-created)."""
+        self.base.points = self._base_points(g)
+        for label, point in zip(self.labels, self.placement.base_points(g), strict=True):
+            label.position = tuple(point)
+
+    def show_force_set(self, shown: bool) -> None:
+        """Show or hide the available force set."""
+        self.force_set_edges.visible = self.force_set_ball.visible = shown
+
     def _cable_points(self, p: np.ndarray) -> np.ndarray:
-        return np.array([[p, b] for b in self.scene.geometry.base_points])
+        return np.array([[p, b] for b in self.placement.base_points(self.scene.geometry)])
 
     def _tetra_vertices(self, p: np.ndarray) -> np.ndarray:
         """B1B2B3P drawn a little inside its edges (`TETRA_INSET`), so that its translucent
         faces lie behind the cables and the base, not over them, and their colours stay true."""
-        v = np.vstack([self.scene.geometry.base_points, p])
+        v = np.vstack([self.placement.base_points(self.scene.geometry), p])
         centre = v.mean(axis=0)
         return centre + (1.0 - TETRA_INSET) * (v - centre)
 
-    def update(self, d: Display) -> None:
-        """Move every dynamic node to the display state (call inside ``server.atomic()``).
+    def update(self, d: Display, m_per_n: float) -> None:
+        """Move every dynamic node to the display state (call inside ``server.atomic()``),
+        forces drawn ``m_per_n`` m per N; the check and the force set (device frame) are
+        turned into the world's.
 
         Only what changed is sent: colours and hidden nodes cost nothing while they stay put.
         """
         p, limits = d.position, self.scene.limits
-        s = self.arrow_m_per_n
+        s = m_per_n
+        placement = self.placement
         self.fingertip.position = p
         self.cables.points = self._cable_points(p)
         colours = np.array([[tension_colour(t, limits)] * 2 for t in d.tensions], dtype=np.uint8)
@@ -491,7 +566,7 @@ class SceneView:
         if self.projection_line.visible != visible:
             self.projection_line.visible = self.projection_point.visible = visible
         if visible and check is not None:
-            end = check.projection_point
+            end = placement.to_world(check.projection_point)
             colour = GREEN if check.projection_feasible else RED
             self.projection_line.points = np.array([[p, end]])
             self.projection_point.position = end
@@ -500,7 +575,7 @@ class SceneView:
                 self.projection_point.color = colour
         if d.force_set is not None and self.force_set_edges.visible:
             k = FORCE_SET_M_PER_N
-            v = p + k * d.force_set.vertices
+            v = p + k * placement.to_world_vector(d.force_set.vertices)
             self.force_set_edges.points = np.array([[v[a], v[b]] for a, b in _BOX_EDGES])
-            self.force_set_ball.position = p + k * d.force_set.centre
+            self.force_set_ball.position = p + k * placement.to_world_vector(d.force_set.centre)
             self.force_set_ball.radius = max(k * d.force_set.inscribed_radius, 1e-4)

@@ -254,3 +254,45 @@ def scene_path(value: str | None):
     from tchi_web.haptics.scene import SCENES
 
     return SCENES / "back.toml" if value is None else value
+
+
+def device_uris(command: str, values: list[str] | None, scene, default: str) -> dict[str, str]:
+    """Each of the scene's devices' URI from ``--device`` values: ``NAME=URI`` for one device
+    (NAME as the scene's ``[[devices]]`` names it), a bare URI for every device not named, and
+    ``default`` for the rest. Every URI is checked against the registry, nothing is opened.
+
+    Raises:
+        UsageError: a NAME the scene does not have, a device given twice, or a bad URI.
+    """
+    from tchi_web.devices.registry import DeviceError, parse_device_uri
+
+    names = list(scene.device_names)
+    named: dict[str, str] = {}
+    bare: str | None = None
+    for value in values or []:
+        name, sep, uri = value.partition("=")
+        if sep and name in names:
+            if name in named:
+                raise UsageError(f"tchi-web {command}: --device gives {name!r} twice")
+            named[name] = uri
+        elif sep and "://" not in name and "?" not in name and len(names) > 1:
+            known = ", ".join(names)
+            raise UsageError(
+                f"tchi-web {command}: --device {value!r}: the scene has no device {name!r} "
+                f"(its devices: {known})"
+            )
+        else:
+            if bare is not None:
+                raise UsageError(
+                    f"tchi-web {command}: --device given twice without a name; use NAME=URI "
+                    f"for each of {', '.join(names)}"
+                )
+            bare = value
+    uris = {name: named.get(name, bare or default) for name in names}
+    for name, uri in uris.items():
+        try:
+            parse_device_uri(uri)
+        except DeviceError as exc:
+            where = f" ({name})" if len(names) > 1 else ""
+            raise UsageError(f"tchi-web {command}: --device{where}: {exc}") from None
+    return uris

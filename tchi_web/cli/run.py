@@ -15,6 +15,7 @@ import numpy as np
 
 from tchi_web.cli.common import (
     UsageError,
+    device_uris,
     mode_argument,
     number,
     scene_argument,
@@ -69,9 +70,11 @@ def _playback_path(file: str) -> tuple[Callable[[float], VecLike], float]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--device",
-        default="sim",
+        action="append",
+        default=None,
         help="sim[?script=hold|push|palpate], udp://HOST:PORT, serial://PATH, "
-        "replay://FILE (default sim)",
+        "replay://FILE (default sim); on a scene with several devices, NAME=URI for each "
+        "(repeat it; a bare URI drives every device not named)",
     )
     scene_argument(p)
     mode_argument(p)
@@ -115,10 +118,14 @@ def run(args: argparse.Namespace) -> int:
     low, high = RATE_RANGE_HZ
     if not low <= args.rate <= high:
         raise UsageError(f"tchi-web run: --rate must be {low:g}..{high:g} Hz, got {args.rate:g}")
-    parse_device_uri(args.device)
     if args.out is not None:
         check_output(args.out)
     scene = load_scene(scene_path(args.scene))
+    uris = device_uris("run", args.device, scene, "sim")
+    if len(uris) > 1:
+        return _run_group(args, scene, uris)
+    args.device = next(iter(uris.values()))
+    parse_device_uri(args.device)
     target = _parse_target(args.target, scene)
     lead, mode = None, args.mode
     if args.playback is not None:
@@ -236,6 +243,112 @@ def run(args: argparse.Namespace) -> int:
     if stats.record_error:
         print(
             f"tchi-web run: recording stopped ({stats.record_error}); the rows before it are "
+            "readable",
+            file=sys.stderr,
+        )
+        return 5
+    return 0
+
+
+def _run_group(args: argparse.Namespace, scene, uris: dict[str, str]) -> int:
+    """``run`` on a scene with several devices: one `ServoGroup`, one recording, the figures
+    per device and in all."""
+    import signal
+
+    from tchi_web.devices.recording import Recorder, scene_meta
+    from tchi_web.devices.registry import open_device
+    from tchi_web.devices.servo import ServoGroup, ServoLoop
+
+    for option in ("target", "playback"):
+        if getattr(args, option) is not None:
+            raise UsageError(f"tchi-web run: --{option} needs a scene with one device")
+    stop_signal().take()  # every argument checked: it opens the devices now
+    views = [scene.for_device(name) for name in uris]
+    loops = []
+    for view, uri in zip(views, uris.values(), strict=True):
+        device = open_device(uri, view, rate_hz=args.rate)
+        loops.append(
+            ServoLoop(device, view, mode=args.mode, rate_hz=args.rate, fault_limit=args.fault_limit)
+        )
+    for loop in loops:
+        loop.device.open()  # each device's record adopted before the header is written
+    recorder = None
+    if args.out is not None:
+        recorder = Recorder.for_output(
+            args.out,
+            objects=[o.name for o in scene.objects],
+            meta=scene_meta(
+                scene,
+                views=views,
+                device=" ".join(f"{n}={u}" for n, u in uris.items()),
+                mode=args.mode,
+                rate_hz=args.rate,
+                device_info={
+                    n: _info_dict(loop.device) for n, loop in zip(uris, loops, strict=True)
+                },
+            ),
+        )
+    group = ServoGroup(loops, clearance_m=scene.clearance_m, recorder=recorder)
+    stop_signal(group.halt)
+    if hasattr(signal, "SIGXFSZ"):
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    try:
+        group.run(args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if recorder is not None and group.recorder is recorder:
+            recorder.close()
+    first = group.stats
+    summary = {
+        "all": {
+            k: first.as_dict()[k]
+            for k in ("ticks", "missed", "rate_hz", "jitter_p50_ms", "jitter_p99_ms", "over_2ms")
+        },
+        "devices": {},
+        "interference": group.interference(),
+    }
+    summary["all"]["stage_us"] = {
+        stage: round(sum(loop.stats.stage_us.get(stage, 0.0) for loop in loops), 2)
+        for stage in first.stage_us
+    }
+    print(
+        f"{first.ticks} ticks of {len(loops)} devices in {first.duration_s:.3f} s: "
+        f"{first.rate_hz:.1f} Hz, jitter p50 {first.jitter_p50_ms:.3f} ms, p99 "
+        f"{first.jitter_p99_ms:.3f} ms, {first.missed} missed, {first.over_2ms} periods over 2 ms"
+    )
+    for name, loop in zip(uris, loops, strict=True):
+        st = loop.stats
+        entry = st.as_dict()
+        entry["device"] = _info_dict(loop.device)
+        summary["devices"][name] = entry
+        print(
+            f"{name}: {st.stale} stale samples, {st.recoveries} recoveries from device faults"
+            f"{', ' + st.message if st.message else ''}"
+        )
+    inter = summary["interference"]
+    closest = inter["closest_m"]
+    print(
+        f"closest approach of the devices' cables: "
+        f"{'n/a' if closest is None else f'{1e3 * closest:.1f} mm'} (clearance "
+        f"{1e3 * scene.clearance_m:.0f} mm; {inter['too_close_ticks']} ticks closer)"
+    )
+    if args.json:
+        print(json.dumps(summary))
+    for name, loop in zip(uris, loops, strict=True):
+        st = loop.stats
+        if st.gave_up:
+            print(f"tchi-web run: {name}: {st.message}; cables commanded to t_min", file=sys.stderr)
+            return 4
+        if st.link_lost:
+            print(
+                f"tchi-web run: {name}: device link lost ({st.message}); cables commanded to t_min",
+                file=sys.stderr,
+            )
+            return 3
+    if first.record_error:
+        print(
+            f"tchi-web run: recording stopped ({first.record_error}); the rows before it are "
             "readable",
             file=sys.stderr,
         )

@@ -71,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
 
     check_output(args.out)
     scene = load_scene(args.scene)
+    if len(scene.devices) > 1:
+        return _simulate_fingers(args, scene)
     meta = scene_meta(scene, device="simulate", trajectory=str(args.trajectory or "palpate"))
     samples = _samples(args, scene)
     first = next(samples, None)
@@ -102,5 +104,86 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{steps} steps -> {args.out} ({contact} in contact): {covered:.1f} s of fingertip "
         f"motion rendered in {spent:.1f} s, {covered / spent:.1f}x real time"
+    )
+    return 0
+
+
+def _simulate_fingers(args: argparse.Namespace, scene) -> int:
+    """``simulate`` on a scene with several devices: every finger palpates its side of the
+    spine at once (`palpation_trajectory` in step), each on its own proxy and through its own
+    device's filter; one row per device per step, with the clearance between them."""
+    import numpy as np
+
+    from tchi_web.core import closest_approach
+    from tchi_web.devices.recording import Recorder, TickState, scene_meta
+    from tchi_web.devices.simulated import PAIRED_TRAVEL_S
+    from tchi_web.haptics.scene import HapticPipeline
+    from tchi_web.haptics.trajectory import palpation_trajectory
+
+    if args.trajectory is not None:
+        raise UsageError(
+            f"tchi-web simulate: --trajectory is one finger's path; {args.scene} has "
+            f"{len(scene.devices)} devices (without it, each palpates its side)"
+        )
+    if scene.anatomy is None:
+        raise UsageError(f"tchi-web simulate: {args.scene} has no back to palpate")
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError(f"tchi-web simulate: --duration must be > 0 s, got {args.duration:g}")
+    if not (math.isfinite(args.rate) and 10 <= args.rate <= 10_000):
+        raise UsageError(f"tchi-web simulate: --rate must be 10..10000 Hz, got {args.rate:g}")
+    views = [scene.for_device(name) for name in scene.device_names]
+    paths = []
+    for view in views:
+        slot = view.devices[0]
+        _, points = palpation_trajectory(
+            scene.anatomy,
+            rate_hz=args.rate,
+            sites=slot.sites(scene.anatomy),
+            sweep=slot.side == "all",
+            travel_s=None if slot.side == "all" else PAIRED_TRAVEL_S,
+        )
+        paths.append(points)
+    pipelines = [HapticPipeline(view) for view in views]
+    for pipeline, points in zip(pipelines, paths, strict=True):
+        pipeline.reset(points[0])
+    bases = [view.placement.base_points(view.geometry) for view in views]
+    meta = scene_meta(scene, views=views, device="simulate", trajectory="palpate")
+    recorder = Recorder.for_output(args.out, objects=[o.name for o in scene.objects], meta=meta)
+    n = round(args.duration * args.rate)
+    contact = too_close = 0
+    closest = math.inf
+    began = time.perf_counter()
+    try:
+        for k in range(n):
+            t = k / args.rate
+            steps = [
+                pipeline.step(t, points[k % len(points)])
+                for pipeline, points in zip(pipelines, paths, strict=True)
+            ]
+            clearance = [math.inf] * len(steps)
+            for i in range(len(steps)):
+                for j in range(i + 1, len(steps)):
+                    d = closest_approach(
+                        bases[i], steps[i].position, bases[j], steps[j].position
+                    ).distance_m
+                    clearance[i], clearance[j] = min(clearance[i], d), min(clearance[j], d)
+            closest = min(closest, *clearance)
+            too_close += min(clearance) < scene.clearance_m
+            for d, (view, step) in enumerate(zip(views, steps, strict=True)):
+                at = view.placement.to_device(np.asarray(step.position))
+                L = inverse_kinematics(view.geometry, at).tolist()
+                tick = TickState(step=step, lengths=(L[0], L[1], L[2]), seq=k + 1)
+                recorder.append(tick, d, clearance[d])
+                contact += step.in_contact
+    except BaseException:
+        recorder.discard()
+        raise
+    recorder.close()
+    spent = time.perf_counter() - began
+    print(
+        f"{n} steps of {len(views)} fingers -> {args.out} ({contact} finger-steps in contact): "
+        f"{n / args.rate:.1f} s of palpation rendered in {spent:.1f} s, "
+        f"{n / args.rate / spent:.1f}x real time; closest approach {1e3 * closest:.1f} mm, "
+        f"{too_close} steps under the {1e3 * scene.clearance_m:.0f} mm clearance"
     )
     return 0

@@ -29,18 +29,28 @@ from tchi_web.core.model import (
     statics_jacobian,
     velocity_jacobian,
 )
+from tchi_web.core.placement import (
+    THIMBLE_RADIUS_M,
+    Approach,
+    Placement,
+    closest_approach,
+    segment_distances,
+)
 from tchi_web.core.workspace import WorkspaceMap, evaluate_workspace, feasible_forces, grid_points
 
 __all__ = [
     "FORCE_LIMIT_N",
     "SINGULAR_TOLERANCE_M",
     "STRATEGIES",
+    "THIMBLE_RADIUS_M",
+    "Approach",
     "ForceCheck",
     "ForceSet",
     "Geometry",
     "HardwareSpec",
     "MappedForce",
     "ParameterError",
+    "Placement",
     "SingularPoseError",
     "Strategy",
     "TchiError",
@@ -52,6 +62,7 @@ __all__ = [
     "available_force_set",
     "cable_tensions",
     "check_force",
+    "closest_approach",
     "evaluate_workspace",
     "feasible_forces",
     "forward_kinematics",
@@ -60,6 +71,7 @@ __all__ = [
     "jacobian_determinant",
     "map_force",
     "map_force_floats",
+    "segment_distances",
     "statics_jacobian",
     "velocity_jacobian",
 ]

@@ -28,7 +28,7 @@ import queue
 import signal
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from multiprocessing.sharedctypes import Synchronized
 from pathlib import Path
@@ -51,7 +51,7 @@ from tchi_web.devices.recording import (
 )
 from tchi_web.devices.registry import DeviceError, open_device, parse_device_uri
 from tchi_web.devices.registry import extension_modules as device_extensions
-from tchi_web.devices.servo import LoopStats, ServoLoop, held_off_message
+from tchi_web.devices.servo import LoopStats, ServoGroup, ServoLoop, held_off_message
 from tchi_web.haptics.objects import extension_modules as object_extensions
 from tchi_web.haptics.render import Region
 from tchi_web.haptics.scene import (
@@ -66,6 +66,7 @@ __all__ = [
     "STATE_DTYPE",
     "Effective",
     "LoopCommand",
+    "LoopFinger",
     "LoopProcess",
     "PlaceFinger",
     "Record",
@@ -207,6 +208,9 @@ class LoopCommand(ABC):
 
     changes_settings = False
     """The child publishes the new `Effective` settings after the command."""
+    whole = False
+    """The command is the whole loop's (every device's), not one device's: it is applied to
+    the `ServoGroup` when there are several."""
 
     @abstractmethod
     def apply(self, loop: ServoLoop) -> str | None:
@@ -217,6 +221,8 @@ class LoopCommand(ABC):
 @dataclass(frozen=True)
 class Stop(LoopCommand):
     """End the run (the loop's last command is t_min)."""
+
+    whole = True
 
     def apply(self, loop: ServoLoop) -> None:
         loop.stop_event.set()
@@ -311,6 +317,7 @@ class Record(LoopCommand):
 
     path: str | None
     meta: dict | None = None
+    whole = True
 
     def apply(self, loop: ServoLoop) -> None:
         if loop.recorder is not None:
@@ -367,7 +374,7 @@ class _ParentWatch:
 
     def __init__(self, parent_pid: int):
         self.parent_pid = parent_pid
-        self.loop: ServoLoop | None = None
+        self.loop: ServoLoop | ServoGroup | None = None
         self.signalled = False
         self.orphaned = False
         signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -382,7 +389,7 @@ class _ParentWatch:
             raise SystemExit(0)
         self.loop.halt()
 
-    def check(self, loop: ServoLoop) -> None:
+    def check(self, loop: ServoLoop | ServoGroup) -> None:
         """Every `COMMAND_POLL_TICKS` ticks: halt the loop if the parent is gone."""
         if self.signalled or os.getppid() != self.parent_pid:
             self.orphaned = self.orphaned or os.getppid() != self.parent_pid
@@ -393,10 +400,10 @@ def _child(
     parent_pid: int,
     modules: list[str],
     scene_path: str,
-    uri: str,
+    uris: dict[str, str],
     mode: Mode,
     rate_hz: float,
-    state: Seqlock,
+    states: list[Seqlock],
     periods: Any,
     commands: Any,
     replies: Any,
@@ -410,29 +417,40 @@ def _child(
         for module in modules:  # extensions registered in the parent: register them here too
             importlib.import_module(module)
         scene = load_scene(scene_path)
-        device = open_device(uri, scene, rate_hz=rate_hz)
-        device.open()  # fail here, before "ready", if the device does not answer
+        several = len(scene.devices) > 1
+        views = [scene.for_device(name) for name in uris] if several else [scene]
         ring = PeriodRing(np.frombuffer(periods, dtype=np.float64))
-        loop = ServoLoop(device, scene, mode=mode, rate_hz=rate_hz, periods=ring)
+        loops = []
+        for view, uri in zip(views, uris.values(), strict=True):
+            device = open_device(uri, view, rate_hz=rate_hz)
+            device.open()  # fail here, before "ready", if the device does not answer
+            loops.append(ServoLoop(device, view, mode=mode, rate_hz=rate_hz, periods=ring))
         sites = scene.anatomy.sites if scene.anatomy is not None else {}
         names = list(sites)[:SITES]
         points = np.array([sites[n]["skin"] for n in names], dtype=float).reshape(-1, 3)
-        metrics = ContactMetrics(points, names, TOUCH_RADIUS_M)
-        loop.observers.append(_Metrics(metrics))
-        watch.loop = loop
+        metrics = []
+        for loop in loops:
+            metrics.append(ContactMetrics(points, names, TOUCH_RADIUS_M))
+            loop.observers.append(_Metrics(metrics[-1]))
+        runner: ServoLoop | ServoGroup = (
+            ServoGroup(loops, clearance_m=scene.clearance_m) if several else loops[0]
+        )
+        watch.loop = runner
         if watch.signalled:
-            loop.halt()
+            runner.halt()
         touched = np.zeros(SITES)
     except Exception as exc:  # any failure to start is reported to the parent, which raises
         replies.put(("error", f"{type(exc).__name__}: {exc}"))
         return
     objects = ["", *(o.name for o in scene.objects)]
 
-    def row(tick: TickState, running: bool) -> tuple:
+    def row(k: int, tick: TickState, running: bool) -> tuple:
+        loop, m = loops[k], metrics[k]
         st = loop.stats
-        touched[: len(metrics.touched)] = metrics.touched
+        touched[: len(m.touched)] = m.touched
+        clearance = runner.clearance[k] if isinstance(runner, ServoGroup) else math.nan
         return (
-            *tick_values(tick, objects),
+            *tick_values(tick, objects, k, clearance),
             tick.gain,
             tick.safe,
             st.ticks,
@@ -443,72 +461,86 @@ def _child(
             st.recoveries,
             st.held_off_s,
             running,
-            metrics.path_m,
-            metrics.peak_n,
-            metrics.impulse_ns,
-            metrics.contact_s,
+            m.path_m,
+            m.peak_n,
+            m.impulse_ns,
+            m.contact_s,
             touched,
         )
 
     reported = [""]  # the recording's failure last told to the parent
 
-    def publish(loop: ServoLoop) -> None:
-        if loop.stats.ticks % COMMAND_POLL_TICKS == 0:
-            watch.check(loop)
-            if loop.stats.record_error != reported[0]:
-                reported[0] = loop.stats.record_error
+    def publish(owner: ServoLoop | ServoGroup) -> None:
+        if owner.stats.ticks % COMMAND_POLL_TICKS == 0:
+            watch.check(owner)
+            if owner.stats.record_error != reported[0]:
+                reported[0] = owner.stats.record_error
                 replies.put(("record", reported[0]))
             try:
                 while True:
-                    command = commands.get_nowait()
-                    note = command.apply(loop)
+                    k, command = commands.get_nowait()
+                    note = command.apply(owner if command.whole else loops[k])
                     if command.changes_settings:
-                        replies.put(("settings", Effective.of(loop, note or "")))
+                        replies.put(("settings", (k, Effective.of(loops[k], note or ""))))
             except queue.Empty:
                 pass
-        if loop.state is not None:
-            state.write(row(loop.state, True))
+        for k, loop in enumerate(loops):
+            if loop.state is not None:
+                states[k].write(row(k, loop.state, True))
 
-    loop.after_tick = publish
-    replies.put(("ready", Effective.of(loop)))
-    stats = loop.run()  # its last command is t_min, and it closes (disables) the device
-    if loop.recorder is not None:
+    runner.after_tick = publish  # type: ignore[assignment]
+    replies.put(("ready", [Effective.of(loop) for loop in loops]))
+    runner.run()  # its last command is t_min, and it closes (disables) every device
+    if runner.recorder is not None:
         with contextlib.suppress(OSError):  # the loop's last flush is done: nothing is lost
-            loop.recorder.close()
-    if loop.state is not None:
-        state.write(row(loop.state, False))
+            runner.recorder.close()
+    for k, loop in enumerate(loops):
+        if loop.state is not None:
+            states[k].write(row(k, loop.state, False))
     if watch.orphaned or os.getppid() != parent_pid:  # nobody reads the replies: go at once
         os._exit(0)
-    replies.put(("done", stats.message))
+    ended = next((loop.stats.message for loop in loops if loop.stats.message), "")
+    if several and ended:
+        failed = next(n for n, loop in zip(uris, loops, strict=True) if loop.stats.message)
+        ended = f"{failed}: {ended}"
+    replies.put(("done", ended))
 
 
 class LoopProcess:
-    """`ServoLoop` in a spawned process (see the module docstring).
+    """`ServoLoop` in a spawned process (see the module docstring); with several devices, one
+    `ServoGroup` of them in that process, each device's tick published in its own row.
+
+    The process's own ``state``, ``stats``, ``metrics``, ``send``... are its first device's;
+    `finger` gives the same for any device.
 
     Args:
         scene_path: the scene file the child loads (the parent draws its own copy).
-        device: device URI; the child opens the device.
+        device: device URI, or each device's (the scene's device name -> URI, in the scene's
+            order); the child opens them.
         mode, rate_hz: as for `ServoLoop`.
-        start: the fingertip's start, m (the target until one is set).
+        start: the (first) fingertip's start, world, m (the target until one is set).
         objects: the scene's object names, in order (to name the touched object).
     """
 
     def __init__(
         self,
         scene_path: str | Path,
-        device: str,
+        device: str | Mapping[str, str],
         *,
         mode: Mode = "force",
         rate_hz: float = 1000.0,
         start: VecLike = (0.0, 0.3, 0.0),
         objects: Sequence[str] = (),
     ):
-        parse_device_uri(device)  # a bad URI is an error now, not in the child
+        uris = {"tchi": device} if isinstance(device, str) else dict(device)
+        for uri in uris.values():
+            parse_device_uri(uri)  # a bad URI is an error now, not in the child
         ctx = mp.get_context("spawn")
+        self.names = list(uris)
         self.period = 1.0 / rate_hz
         self.target = (float(start[0]), float(start[1]), float(start[2]))
         self._objects = ["", *objects]
-        self._state = Seqlock(STATE_DTYPE, ctx)
+        self._states = [Seqlock(STATE_DTYPE, ctx) for _ in uris]
         self._periods = ctx.RawArray("d", RING_TICKS + 1)
         self._ring = PeriodRing(np.frombuffer(self._periods, dtype=np.float64))
         self._commands = ctx.Queue()
@@ -521,10 +553,10 @@ class LoopProcess:
                 os.getpid(),
                 sorted({*device_extensions(), *object_extensions()}),
                 str(scene_path),
-                device,
+                uris,
                 mode,
                 rate_hz,
-                self._state,
+                self._states,
                 self._periods,
                 self._commands,
                 self._replies,
@@ -533,14 +565,24 @@ class LoopProcess:
         self._message = ""
         self.record_error = ""
         """Why the servo process's recording stopped ("" while it records), after `refresh`."""
-        self.effective: Effective | None = None
-        """The device's effective settings (`Effective`), once started; `refresh` reads the
+        self.effectives: list[Effective | None] = [None] * len(uris)
+        """Each device's effective settings (`Effective`), once started; `refresh` reads the
         newer ones the servo process published after an edit."""
+        self._fingers = [LoopFinger(self, k) for k in range(len(uris))]
+
+    @property
+    def effective(self) -> Effective | None:
+        """The first device's effective settings."""
+        return self.effectives[0]
+
+    def finger(self, k: int) -> LoopFinger:
+        """Device number ``k``'s part of the loop, with this class's interface."""
+        return self._fingers[k]
 
     def start(
         self, timeout_s: float = 30.0, *, cancelled: Callable[[], bool] | None = None
     ) -> None:
-        """Start the child; raises `DeviceError` if it cannot open the device. ``cancelled``
+        """Start the child; raises `DeviceError` if it cannot open a device. ``cancelled``
         (say, a signal came) is asked every 50 ms meanwhile: if True, the child is stopped and
         `start` returns with `effective` None."""
         self._process.start()
@@ -560,46 +602,51 @@ class LoopProcess:
         if kind == "error":
             self._process.join(5)
             raise DeviceError(message.split(": ", 1)[-1])
-        self.effective = message
+        self.effectives = list(message)
 
     def refresh(self) -> Effective | None:
         """Take what the servo process published since (new `Effective` settings, why it
-        ended); returns the newest settings."""
+        ended); returns the first device's newest settings."""
         try:
             while True:
                 kind, message = self._replies.get_nowait()
                 if kind == "settings":
-                    self.effective = message
+                    k, effective = message
+                    self.effectives[k] = effective
                 elif kind == "record":
                     self.record_error = message
                 elif kind == "done" and message:
                     self._message = message
         except queue.Empty:
             pass
-        return self.effective
+        return self.effectives[0]
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the loop (its last command is t_min) and wait for the child."""
         if self._process.is_alive():
-            self._commands.put(Stop())
+            self._commands.put((0, Stop()))
             self._process.join(timeout)
         if self._process.is_alive():
             self._process.kill()
 
-    def send(self, command: LoopCommand) -> None:
-        """Queue a command for the loop (applied within `COMMAND_POLL_TICKS` ticks)."""
-        self._commands.put(command)
+    def send(self, command: LoopCommand, device: int = 0) -> None:
+        """Queue a command for device number ``device`` (or the whole loop, `LoopCommand.whole`),
+        applied within `COMMAND_POLL_TICKS` ticks."""
+        self._commands.put((device, command))
 
     def set_target(self, position: VecLike) -> None:
-        self.target = (float(position[0]), float(position[1]), float(position[2]))
-        self.send(SetTarget(self.target))
+        self._fingers[0].set_target(position)
+        self.target = self._fingers[0].target
 
     def release_hand(self) -> None:
         self.send(ReleaseHand())
 
     @property
     def state(self) -> TickState | None:
-        r = self._state.read()
+        return self._state(0)
+
+    def _state(self, k: int) -> TickState | None:
+        r = self._states[k].read()
         if r is None:
             return None
 
@@ -630,11 +677,23 @@ class LoopProcess:
             seq=int(r["seq"]),
         )
 
+    def clearance_m(self, k: int = 0) -> float:
+        """Device ``k``'s least distance to another device's cables at its last tick, m (NaN
+        with one device or before the first tick)."""
+        r = self._states[k].read()
+        return math.nan if r is None else float(r["clearance"])
+
     @property
     def stats(self) -> LoopStats:
-        r = self._state.read()
+        return self._stats(0)
+
+    def _stats(self, k: int) -> LoopStats:
+        r = self._states[k].read()
         dead = self._process.pid is not None and not self._process.is_alive()
-        lost = dead or (r is not None and bool(r["link_lost"]))
+        lost = dead or any(
+            row is not None and bool(row["link_lost"])
+            for row in (lock.read() for lock in self._states)
+        )
         if lost and not self._message:
             self.refresh()
             self._message = self._message or self._ended()
@@ -690,9 +749,12 @@ class LoopProcess:
         return self._process.is_alive() or self._process.exitcode == 0
 
     def metrics(self, names: Sequence[str]) -> ContactTotals | None:
-        """What the finger did since the last `ResetMetrics`, from every tick of the loop;
+        return self._metrics(0, names)
+
+    def _metrics(self, k: int, names: Sequence[str]) -> ContactTotals | None:
+        """What finger ``k`` did since the last `ResetMetrics`, from every tick of the loop;
         ``names``: the scene's candidate sites, in order (None before the first tick)."""
-        r = self._state.read()
+        r = self._states[k].read()
         if r is None:
             return None
         return contact_totals(
@@ -707,3 +769,73 @@ class LoopProcess:
     def recent_periods(self, seconds: float) -> np.ndarray:
         """Periods between the child's tick starts of the last ``seconds``, s."""
         return self._ring.recent_periods(seconds, self.period)
+
+
+class LoopFinger:
+    """One device of a `LoopProcess`, with the process's interface (``state``, ``stats``,
+    ``target``, ``send``, ``metrics``...) for that device; `start` and `stop` are the
+    process's own, done by the first device's owner (these do nothing)."""
+
+    def __init__(self, process: LoopProcess, k: int):
+        self.process, self.k = process, k
+        self.name = process.names[k]
+        self.period = process.period
+        self.target = process.target
+
+    @property
+    def effective(self) -> Effective | None:
+        return self.process.effectives[self.k]
+
+    @property
+    def record_error(self) -> str:
+        return self.process.record_error
+
+    def start(self, timeout_s: float = 30.0, *, cancelled: Callable[[], bool] | None = None):
+        """The process is started by its first device's owner."""
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """The process is stopped by its first device's owner."""
+
+    def refresh(self) -> Effective | None:
+        self.process.refresh()
+        return self.effective
+
+    def send(self, command: LoopCommand) -> None:
+        self.process.send(command, self.k)
+
+    def set_target(self, position: VecLike) -> None:
+        self.target = (float(position[0]), float(position[1]), float(position[2]))
+        self.send(SetTarget(self.target))
+
+    def release_hand(self) -> None:
+        self.send(ReleaseHand())
+
+    @property
+    def state(self) -> TickState | None:
+        return self.process._state(self.k)
+
+    @property
+    def stats(self) -> LoopStats:
+        return self.process._stats(self.k)
+
+    @property
+    def clearance_m(self) -> float:
+        return self.process.clearance_m(self.k)
+
+    def metrics(self, names: Sequence[str]) -> ContactTotals | None:
+        return self.process._metrics(self.k, names)
+
+    @property
+    def alive(self) -> bool:
+        return self.process.alive
+
+    @property
+    def commanded_t_min(self) -> bool:
+        return self.process.commanded_t_min
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid
+
+    def recent_periods(self, seconds: float) -> np.ndarray:
+        return self.process.recent_periods(seconds)

@@ -24,6 +24,7 @@ import csv
 import dataclasses
 import errno
 import json
+import math
 import os
 import struct
 import tempfile
@@ -68,8 +69,11 @@ __all__ = [
     "ticks_to_rows",
 ]
 
-VERSION = 1
+VERSION = 2
 MAGIC = b"TCHIREC" + str(VERSION).encode()
+READS = (1, 2)
+"""The versions `read_recording` opens: 1 (one device, without the ``device`` and
+``clearance`` columns) and 2."""
 Mode = Literal["force", "position", "combined"]
 MODES: tuple[Mode, ...] = ("force", "position", "combined")
 LAYERS = ("", "skin", "tissue", "bone", "surface")
@@ -134,11 +138,17 @@ COLUMNS: tuple[Column, ...] = (
     Column("object", "u1", "", "object touched, a code into the header's objects"),
     Column("faults", "<u2", "", "device fault bits"),
     Column("seq", "<u4", "", "device sample sequence number (0: no sample, t_min commanded)"),
+    Column("device", "u1", "", "the device of the row, an index into the header's devices"),
+    Column("clearance", "<f8", "m", "least distance to another device's cables (NaN: alone)"),
 )
-"""The one column list of a tick (see `TickState`)."""
+"""The one column list of a tick (see `TickState`), version 2."""
+COLUMNS_V1 = COLUMNS[:-2]
+"""Version 1's columns: those of one device, without ``device`` and ``clearance``."""
 
 ROW_DTYPE = np.dtype([(c.name, c.dtype) for c in COLUMNS])
-"""A binary row: the packed little-endian structured type of `COLUMNS` (171 bytes)."""
+"""A binary row: the packed little-endian structured type of `COLUMNS` (180 bytes)."""
+ROW_DTYPE_V1 = np.dtype([(c.name, c.dtype) for c in COLUMNS_V1])
+"""A version 1 row (171 bytes)."""
 _ROW = struct.Struct(
     "<" + "".join({"<f8": "d", "u1": "B", "<u2": "H", "<u4": "I"}[c.dtype] for c in COLUMNS)
 )
@@ -147,8 +157,11 @@ CSV_COLUMNS = tuple(c.name for c in COLUMNS)
 """The CSV export's header: `COLUMNS` by name, the coded columns written as their names."""
 
 
-def tick_values(tick: TickState, objects: Sequence[str]) -> tuple:
-    """A tick's values in `COLUMNS` order (codes for mode, layer and object)."""
+def tick_values(
+    tick: TickState, objects: Sequence[str], device: int = 0, clearance_m: float = math.nan
+) -> tuple:
+    """A tick's values in `COLUMNS` order (codes for mode, layer and object), for device
+    number ``device`` of the scene, ``clearance_m`` from the others' cables (m)."""
     s = tick.step
     return (
         s.t,
@@ -166,6 +179,8 @@ def tick_values(tick: TickState, objects: Sequence[str]) -> tuple:
         objects.index(s.object) if s.object in objects else 0,
         tick.faults & 0xFFFF,
         tick.seq & 0xFFFFFFFF,
+        device,
+        clearance_m,
     )
 
 
@@ -235,9 +250,11 @@ class Recorder:
         self.rows = 0
         self.csv: Path | None = None  # written from the rows by `close` (`for_output`)
 
-    def append(self, tick: TickState) -> None:
-        """Buffer one tick; hand the buffer to the kernel when ``flush_s`` has passed."""
-        self.buffer += _ROW.pack(*tick_values(tick, self.objects))
+    def append(self, tick: TickState, device: int = 0, clearance_m: float = math.nan) -> None:
+        """Buffer one tick (of device number ``device``, ``clearance_m`` from the others' cables,
+        m); hand the buffer to the kernel when ``flush_s`` has passed. With several devices,
+        each tick appends one row per device, in the header's order."""
+        self.buffer += _ROW.pack(*tick_values(tick, self.objects, device, clearance_m))
         self.rows += 1
         now = time.monotonic()
         if now - self.last_flush >= self.flush_s:
@@ -314,6 +331,47 @@ class Recording:
         return len(self.data)
 
     @property
+    def devices(self) -> list[dict]:
+        """Each device's entry: name, placement (``origin_m``, ``yaw_deg``), geometry (m),
+        limits (N) and hardware; a version 1 recording's one device is named "tchi"."""
+        devices = self.meta.get("devices")
+        if isinstance(devices, list) and devices:
+            return devices
+        return [
+            {
+                "name": "tchi",
+                "placement": {"origin_m": [0.0, 0.0, 0.0], "yaw_deg": 0.0},
+                **{k: self.meta[k] for k in ("geometry", "limits", "hardware") if k in self.meta},
+            }
+        ]
+
+    def finger(self, name: str | int) -> Recording:
+        """One device's rows, as a recording of its own (rows interleave one per device per
+        tick: a strided view, nothing copied); its header's geometry, limits and hardware are
+        that device's, and ``placement`` says where it sits.
+
+        Raises:
+            RecordingError: no device of that name (or number).
+        """
+        devices = self.devices
+        names = [d["name"] for d in devices]
+        k = name if isinstance(name, int) else names.index(name) if name in names else -1
+        if not 0 <= k < len(devices):
+            raise RecordingError(
+                f"{self.name}: no device {name!r} in the recording (its devices: "
+                f"{', '.join(names)})"
+            )
+        n = len(devices)
+        whole = (len(self.data) // n) * n  # a crash can cut the last tick's rows short
+        meta = {**self.meta, **devices[k], "device": devices[k]["name"]}
+        return Recording(meta, self.data[k:whole:n], self.path, self.dropped_bytes)
+
+    @property
+    def placement(self) -> dict:
+        """Where the device of a one-device view (`finger`) sits: origin_m (m), yaw_deg."""
+        return self.meta.get("placement") or {"origin_m": [0.0, 0.0, 0.0], "yaw_deg": 0.0}
+
+    @property
     def duration_s(self) -> float:
         """Time from the first row to the last, s (0 without rows)."""
         return float(self.data["t"][-1] - self.data["t"][0]) if len(self.data) else 0.0
@@ -329,7 +387,7 @@ class Recording:
             return ""
         return (
             f"{self.name}: the recording was cut short; its partial last row "
-            f"({self.dropped_bytes} of {ROW_DTYPE.itemsize} bytes) was dropped"
+            f"({self.dropped_bytes} of {self.data.dtype.itemsize} bytes) was dropped"
         )
 
     def rows_between(self, t_from: float | None = None, t_to: float | None = None) -> slice:
@@ -346,13 +404,14 @@ class Recording:
         the coded columns; returns the number of rows written."""
         names = {c: self.meta[key] for c, key in _CODED.items()}
         rows = self.data[self.rows_between(t_from, t_to)]
+        header = [c for c in CSV_COLUMNS if c in rows.dtype.names]  # version 1: no device
         with open(path, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(CSV_COLUMNS)
+            w.writerow(header)
             for lo in range(0, len(rows), 50_000):  # a chunk at a time: the file may be long
                 chunk = rows[lo : lo + 50_000]
-                columns = [chunk[c].tolist() for c in CSV_COLUMNS]
-                for k, c in enumerate(CSV_COLUMNS):
+                columns = [chunk[c].tolist() for c in header]
+                for k, c in enumerate(header):
                     if c in names:
                         known = names[c]  # a damaged row's code names nothing: "?"
                         columns[k] = [known[i] if i < len(known) else "?" for i in columns[k]]
@@ -360,18 +419,37 @@ class Recording:
         return len(rows)
 
 
-def scene_meta(scene: Scene, **more) -> dict:
+def scene_meta(scene: Scene, *, views: Sequence[Scene] | None = None, **more) -> dict:
     """The header entries that let a viewer draw a recording as it was run: the scene file,
-    its title, the geometry (m), the tension limits (N) and the hardware (SI units) the device
-    was driven with (write it after the device's record was adopted: `Effective`), and
-    ``more``."""
+    its title, and for every device (``views``: each device's `Scene.for_device`, as driven;
+    the scene itself when it has one device) its name, placement, geometry (m), tension limits
+    (N) and hardware (SI units), as the device was driven (write it after the device's record
+    was adopted: `Effective`); the first device's are also the header's own ``geometry``,
+    ``limits`` and ``hardware``; and ``more``."""
+    devices = [_device_meta(view) for view in (views or [scene])]
+    first = devices[0]
     return {
         "scene": str(scene.path) if scene.path is not None else "",
         "title": scene.title,
-        "geometry": {"lx": scene.geometry.lx, "lz": scene.geometry.lz},
-        "limits": {"t_min": scene.limits.t_min, "t_max": scene.limits.t_max},
-        "hardware": dataclasses.asdict(scene.hardware),
+        "geometry": first["geometry"],
+        "limits": first["limits"],
+        "hardware": first["hardware"],
+        "devices": devices,
         **more,
+    }
+
+
+def _device_meta(view: Scene) -> dict:
+    placement = view.placement
+    return {
+        "name": view.devices[0].name if view.devices else "tchi",
+        "placement": {
+            "origin_m": list(placement.origin_m),
+            "yaw_deg": math.degrees(placement.yaw_rad),
+        },
+        "geometry": {"lx": view.geometry.lx, "lz": view.geometry.lz},
+        "limits": {"t_min": view.limits.t_min, "t_max": view.limits.t_max},
+        "hardware": dataclasses.asdict(view.hardware),
     }
 
 
@@ -393,11 +471,11 @@ def read_recording(path: str | Path) -> Recording:
                 raise RecordingError(f"{path}: not a tchi-web recording")
             if len(head) < 8:
                 raise RecordingError(f"{path}: the recording's header is cut short")
-            if head[:8] != MAGIC:
-                version = head[7:8].decode(errors="replace")
+            version = int(head[7:8])
+            if version not in READS:
                 raise RecordingError(
-                    f"{path}: a recording of version {version!r}; this tchi-web reads version "
-                    f"{VERSION}"
+                    f"{path}: a recording of version {version}; this tchi-web reads versions "
+                    f"{' and '.join(map(str, READS))}"
                 )
             if len(head) < 12:
                 raise RecordingError(f"{path}: the recording's header is cut short")
@@ -418,22 +496,30 @@ def read_recording(path: str | Path) -> Recording:
     if not isinstance(meta, dict):
         raise RecordingError(f"{path}: the recording's header is damaged")
     columns = meta.get("columns")
-    if columns != [c.name for c in COLUMNS] or meta.get("row_bytes") != ROW_DTYPE.itemsize:
+    layout, row = (COLUMNS, ROW_DTYPE) if version == 2 else (COLUMNS_V1, ROW_DTYPE_V1)
+    if columns != [c.name for c in layout] or meta.get("row_bytes") != row.itemsize:
         raise RecordingError(
-            f"{path}: the recording's columns are not this version's ({ROW_DTYPE.itemsize}-byte "
-            f"rows of {len(COLUMNS)} columns)"
+            f"{path}: the recording's columns are not version {version}'s ({row.itemsize}-byte "
+            f"rows of {len(layout)} columns)"
         )
+    devices = meta.get("devices", [{}]) if version == 2 else [{}]
+    if (
+        not isinstance(devices, list)
+        or not devices
+        or not all(isinstance(d, dict) and isinstance(d.get("name", ""), str) for d in devices)
+    ):
+        raise RecordingError(f"{path}: the recording's header is damaged (its devices)")
     for key in _CODED.values():
         names = meta.get(key)
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
             raise RecordingError(f"{path}: the recording's header is damaged (its {key})")
     offset = 12 + size
     body = path.stat().st_size - offset
-    n, dropped = divmod(body, ROW_DTYPE.itemsize)
+    n, dropped = divmod(body, row.itemsize)
     if n == 0:
-        data = np.zeros(0, dtype=ROW_DTYPE)
+        data = np.zeros(0, dtype=row)
     else:
-        data = np.memmap(path, dtype=ROW_DTYPE, mode="r", offset=offset, shape=(n,))
+        data = np.memmap(path, dtype=row, mode="r", offset=offset, shape=(n,))
     return Recording(meta, data, path, dropped)
 
 

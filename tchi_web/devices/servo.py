@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from tchi_web.core import (
+    THIMBLE_RADIUS_M,
     Geometry,
     HardwareSpec,
     ParameterError,
@@ -43,6 +44,7 @@ from tchi_web.core import (
     UnreachableError,
     Vec3,
     VecLike,
+    closest_approach,
     forward_kinematics,
 )
 from tchi_web.devices.device import DeviceSample, HapticDevice
@@ -58,7 +60,7 @@ from tchi_web.devices.recording import MODES, Mode, Recorder, TickState
 from tchi_web.haptics.render import Contact, Region
 from tchi_web.haptics.scene import HapticPipeline, HapticStep, Scene, render_force
 
-__all__ = ["LoopStats", "ServoLoop", "held_off_message"]
+__all__ = ["LoopStats", "ServoGroup", "ServoLoop", "held_off_message", "run_fixed_rate"]
 
 STAGES: tuple[str, ...] = ("read", "kinematics", "contact", "map", "command", "record")
 RATE_RANGE_HZ = (10.0, 20000.0)
@@ -305,9 +307,15 @@ class ServoLoop:
 
     # -------------------------------------------------------------- control
     def set_target(self, position: VecLike) -> None:
-        """Move the position-control target (and a simulated user's hand), m."""
+        """Move the position-control target (and a simulated user's hand), world, m."""
         self.target = (float(position[0]), float(position[1]), float(position[2]))
-        self.device.set_target(self.target)
+        self.device.set_target(self._to_device(self.target))
+
+    def _to_device(self, position: VecLike) -> Vec3:
+        placement = self.scene.placement
+        if placement.identity:
+            return (float(position[0]), float(position[1]), float(position[2]))
+        return placement.point_to_device(position)
 
     def release_hand(self) -> None:
         """Give a simulated user's hand back to its script (after `set_target`)."""
@@ -336,8 +344,8 @@ class ServoLoop:
         self._pending_regions = tuple(regions)
 
     def place_finger(self, position: VecLike) -> None:
-        """Put a simulated finger at ``position`` (m), at rest (no-op for real devices)."""
-        self.device.place_finger(position)
+        """Put a simulated finger at ``position`` (world, m), at rest (no-op for real devices)."""
+        self.device.place_finger(self._to_device(position))
 
     def reset_ramp(self) -> None:
         """Start the force ramp-in again (after a fault)."""
@@ -396,47 +404,8 @@ class ServoLoop:
 
     def run(self, duration_s: float | None = None) -> LoopStats:
         """Run until ``duration_s`` elapses, `stop` is called or the link is lost."""
-        self.take_priority()
-        device, stats = self.device, self.stats
-        stage_sum = dict.fromkeys(STAGES, 0.0)
-        tally = PeriodTally(self.period)
-        with realtime_section():
-            device.open()
-            self.pipeline.reset(self.scene.start)
-            clock = time.perf_counter
-            t0 = clock()
-            deadline = t0
-            n_max = None if duration_s is None else max(1, round(duration_s / self.period))
-            try:
-                while not (self.halted or self.stop_event.is_set()) and (
-                    n_max is None or stats.ticks < n_max
-                ):
-                    if self.realtime:
-                        self.wait(deadline)
-                    start = clock()
-                    tally.add(start)
-                    self.periods.add(start)
-                    self._tick(start - t0, stage_sum)
-                    stats.ticks += 1
-                    if self.after_tick is not None:
-                        self.after_tick(self)
-                    deadline += self.period
-                    if clock() > deadline:
-                        stats.missed += 1
-                        if self.realtime and clock() > deadline + self.period:
-                            deadline = clock()  # do not try to catch up a backlog
-                    if stats.link_lost or stats.gave_up:
-                        break
-            finally:
-                device.command(self.safe_tensions)
-                device.close()
-                if self.recorder is not None:
-                    try:
-                        self.recorder.flush()
-                    except OSError as exc:
-                        self.drop_recorder(exc)
-        self._summarise(tally, stage_sum)
-        return stats
+        run_fixed_rate(self, [self], duration_s)
+        return self.stats
 
     def recent_periods(self, seconds: float) -> np.ndarray:
         """Periods between the tick starts of the last ``seconds`` (at most 65,535), s."""
@@ -523,8 +492,8 @@ class ServoLoop:
         return sample
 
     def _locate(self, t: float, sample: DeviceSample) -> Vec3 | None:
-        """The fingertip from the cable lengths (eq. 4), m; None (cables at t_min) when the
-        lengths meet at no point."""
+        """The fingertip from the cable lengths (eq. 4), in the world, m; None (cables at t_min)
+        when the lengths meet at no point."""
         try:
             p = forward_kinematics(self.scene.geometry, sample.lengths)
         except UnreachableError:
@@ -534,6 +503,9 @@ class ServoLoop:
         if self.path is not None:
             self.set_target(self.path(t))
         x = (float(p[0]), float(p[1]), float(p[2]))
+        placement = self.scene.placement
+        if not placement.identity:  # the device's frame {0} to the world's
+            x = placement.point_to_world(x)
         if self.gap is not None:
             self._resume(t, x)
         return x
@@ -648,3 +620,236 @@ class ServoLoop:
             s.over_2ms = tally.over_budget
         s.stage_us = {k: 1e6 * v / max(s.ticks, 1) for k, v in stage_sum.items()}
         s.link = self.device.status.stats.as_dict()
+
+
+class ServoGroup:
+    """Several devices of one scene in one fixed-rate loop: each tick reads every device,
+    renders each finger's own proxy on the same objects, maps each force through its own
+    device's filter and commands them all, then measures how close the devices' cables come
+    (`closest_approach`) and records every device's row (`Recorder.append`, one row per
+    device per tick, in order).
+
+    Each device keeps its own `ServoLoop` (``loops``, named by ``names``): its ramp, its gaps,
+    its fault recovery and its `LoopStats`. A fault on one drops that device to t_min and
+    recovers it while the others render on. A lost link or a device that keeps faulting ends
+    the whole run (every cable to t_min), as it does with one device.
+
+    Args:
+        loops: one `ServoLoop` per device, each on its `Scene.for_device` (without recorders).
+        clearance_m: the clearance the scene asks for, m; ticks closer are counted.
+        fingertip_radius_m: the thimble's radius in the clearance check, m.
+        recorder: optional `Recorder` (its header lists the devices in this order).
+    """
+
+    def __init__(
+        self,
+        loops: Sequence[ServoLoop],
+        *,
+        clearance_m: float,
+        fingertip_radius_m: float = THIMBLE_RADIUS_M,
+        recorder: Recorder | None = None,
+    ):
+        if not loops:
+            raise ParameterError("a servo group needs at least one device")
+        rates = {loop.period for loop in loops}
+        if len(rates) != 1:
+            raise ParameterError("every device of a servo group runs at the same rate")
+        self.loops = list(loops)
+        self.names = [loop.scene.devices[0].name for loop in loops]
+        self.period = loops[0].period
+        self.realtime = loops[0].realtime
+        self.periods = loops[0].periods
+        self.clearance_m = float(clearance_m)
+        self.fingertip_radius_m = float(fingertip_radius_m)
+        self.recorder = recorder
+        self.stop_event = threading.Event()
+        self.halted = False
+        self.thread: threading.Thread | None = None
+        self.after_tick: Callable[[ServoGroup], None] | None = None
+        self.clearance = [math.nan] * len(self.loops)
+        """Each device's least distance to another device's cables this tick, m."""
+        self.closest_m = math.inf
+        """The least clearance of the run so far, m."""
+        self.too_close_ticks = 0
+        """Ticks with two devices closer than ``clearance_m``."""
+        self.too_close_s: list[tuple[float, float]] = []
+        """When the clearance was broken: (from, to), s from the start."""
+        self.between: tuple[str, ...] = ()
+        """What was closest when the clearance was broken last: device and part, twice."""
+        self.interference_us = 0.0
+        self._interference_s = 0.0
+
+    @property
+    def stats(self) -> LoopStats:
+        """The first device's figures, which carry the group's timing (rate, jitter) and
+        the recording's failure."""
+        return self.loops[0].stats
+
+    @property
+    def scene(self) -> Scene:
+        """The first device's scene (every device's has the same objects)."""
+        return self.loops[0].scene
+
+    def drop_recorder(self, exc: OSError) -> None:
+        """The recording failed: stop it and say why (see `ServoLoop.drop_recorder`)."""
+        recorder, self.recorder = self.recorder, None
+        lead = self.loops[0]
+        lead.recorder = recorder
+        lead.drop_recorder(exc)
+
+    def start(self, duration_s: float | None = None) -> threading.Thread:
+        """Run in a daemon thread; returns it."""
+        self.thread = threading.Thread(
+            target=self.run, args=(duration_s,), name="tchi-servo", daemon=True
+        )
+        self.thread.start()
+        return self.thread
+
+    def halt(self) -> None:
+        """End the run after the tick under way (see `ServoLoop.halt`)."""
+        self.halted = True
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self.stop_event.set()
+        if self.thread is not None and self.thread is not threading.current_thread():
+            self.thread.join(timeout)
+
+    def run(self, duration_s: float | None = None) -> list[LoopStats]:
+        """Run every device until ``duration_s`` elapses, `stop` is called or a link is lost;
+        returns each device's `LoopStats`."""
+        run_fixed_rate(self, self.loops, duration_s)
+        ticks = max(self.stats.ticks, 1)
+        self.interference_us = 1e6 * self._interference_s / ticks
+        return [loop.stats for loop in self.loops]
+
+    def interfere(self, t: float) -> None:
+        """This tick's clearance between every pair of devices (world frame), m."""
+        a = time.perf_counter()
+        states = [loop.state for loop in self.loops]
+        clearance = [math.inf] * len(self.loops)
+        worst: tuple[float, tuple[str, ...]] = (math.inf, ())
+        for i in range(len(self.loops)):
+            for j in range(i + 1, len(self.loops)):
+                si, sj = states[i], states[j]
+                if si is None or sj is None:
+                    continue
+                li, lj = self.loops[i].scene, self.loops[j].scene
+                approach = closest_approach(
+                    li.placement.base_points(li.geometry),
+                    si.step.position,
+                    lj.placement.base_points(lj.geometry),
+                    sj.step.position,
+                    fingertip_radius_m=self.fingertip_radius_m,
+                )
+                d = approach.distance_m
+                clearance[i], clearance[j] = min(clearance[i], d), min(clearance[j], d)
+                if d < worst[0]:
+                    part_i, part_j = approach.between
+                    worst = (d, (self.names[i], part_i, self.names[j], part_j))
+        self.clearance = clearance
+        d = worst[0]
+        self.closest_m = min(self.closest_m, d)
+        if d < self.clearance_m:
+            self.too_close_ticks += 1
+            self.between = worst[1]
+            spans = self.too_close_s
+            if spans and t - spans[-1][1] < 2.5 * self.period:
+                spans[-1] = (spans[-1][0], t)
+            else:
+                spans.append((t, t))
+        self._interference_s += time.perf_counter() - a
+
+    def record(self) -> None:
+        """This tick's rows, one per device, in order."""
+        recorder = self.recorder
+        if recorder is None:
+            return
+        try:
+            for k, loop in enumerate(self.loops):
+                if loop.state is not None:
+                    recorder.append(loop.state, k, self.clearance[k])
+        except OSError as exc:
+            self.drop_recorder(exc)
+
+    def interference(self) -> dict[str, Any]:
+        """The run's clearance figures: the clearance asked (m), the closest approach (m),
+        ticks and spans below it, what was closest, and the check's cost per tick (µs)."""
+        return {
+            "clearance_m": self.clearance_m,
+            "closest_m": round(self.closest_m, 6) if math.isfinite(self.closest_m) else None,
+            "too_close_ticks": self.too_close_ticks,
+            "too_close_spans_s": [[round(a, 3), round(b, 3)] for a, b in self.too_close_s[:50]],
+            "between": list(self.between),
+            "check_us": round(self.interference_us, 2),
+        }
+
+
+def run_fixed_rate(
+    owner: ServoLoop | ServoGroup, loops: Sequence[ServoLoop], duration_s: float | None
+) -> None:
+    """The fixed-rate loop of one device (``owner`` is its `ServoLoop`) or of several (a
+    `ServoGroup`): open every device, tick each in order on one clock, command t_min and close
+    them all at the end. The periods are measured between tick starts; every device's
+    `LoopStats` gets the run's timing and its own stages."""
+    first = loops[0]
+    first.take_priority()
+    for loop in loops[1:]:
+        loop.stats.priority, loop._spin_s = first.stats.priority, first._spin_s
+    group = owner if isinstance(owner, ServoGroup) else None
+    stage_sums = [dict.fromkeys(STAGES, 0.0) for _ in loops]
+    tally = PeriodTally(first.period)
+    period, realtime = first.period, first.realtime
+    opened: list[ServoLoop] = []
+    with realtime_section():
+        try:
+            for loop in loops:
+                loop.device.open()
+                opened.append(loop)
+                loop.pipeline.reset(loop.scene.start)
+            clock = time.perf_counter
+            t0 = clock()
+            deadline = t0
+            n_max = None if duration_s is None else max(1, round(duration_s / period))
+            ticks = 0
+            missed = 0
+            while not (owner.halted or owner.stop_event.is_set()) and (
+                n_max is None or ticks < n_max
+            ):
+                if realtime:
+                    first.wait(deadline)
+                start = clock()
+                tally.add(start)
+                owner.periods.add(start)
+                t = start - t0
+                for loop, stage_sum in zip(loops, stage_sums, strict=True):
+                    loop._tick(t, stage_sum)
+                    loop.stats.ticks += 1
+                ticks += 1
+                if group is not None:
+                    group.interfere(t)
+                    group.record()
+                if owner.after_tick is not None:
+                    owner.after_tick(owner)  # type: ignore[arg-type]
+                deadline += period
+                if clock() > deadline:
+                    missed += 1
+                    for loop in loops:
+                        loop.stats.missed = missed
+                    if realtime and clock() > deadline + period:
+                        deadline = clock()  # do not try to catch up a backlog
+                if any(loop.stats.link_lost or loop.stats.gave_up for loop in loops):
+                    break
+        finally:
+            for loop in opened:
+                loop.device.command(loop.safe_tensions)
+                loop.device.close()
+            for recorder, dropper in [(loop.recorder, loop) for loop in loops] + (
+                [(group.recorder, group)] if group is not None else []
+            ):
+                if recorder is not None:
+                    try:
+                        recorder.flush()
+                    except OSError as exc:
+                        dropper.drop_recorder(exc)
+    for loop, stage_sum in zip(loops, stage_sums, strict=True):
+        loop._summarise(tally, stage_sum)

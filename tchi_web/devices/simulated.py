@@ -276,20 +276,34 @@ class SimulatedDevice(HapticDevice):
         self.physics.v[:] = 0.0
 
 
+PAIRED_TRAVEL_S = 0.4
+"""With several fingers, each palpating its side, every move between sites takes this long
+(s), so that both sides of a level are pressed at the same time."""
+
+
 def scene_target(
     script: str, scene: Scene, *, speed: float = 0.05, rate_hz: float = 1000.0
 ) -> Callable[[float], Vec3]:
     """The simulated user's target motion for a script in a scene: t (s) -> position (m).
 
     ``palpate`` is the scripted palpation session on the scene's back
-    (`palpation_trajectory`), repeated for as long as the device runs; the other scripts are
+    (`palpation_trajectory`), repeated for as long as the device runs (a device given one
+    side of the spine, ``sites = "left"``, palpates that side's sites, level by level in step
+    with the other side's finger); the other scripts are
     those of `scripted_target`, from the scene's start.
     """
     if script != "palpate":
         return scripted_target(script, scene.start, speed=speed)
     if scene.anatomy is None:
         raise DeviceError("the palpate script needs a scene with the back")
-    trajectory = palpation_trajectory(scene.anatomy, rate_hz=rate_hz)
+    slot = scene.devices[0] if scene.devices else None
+    if slot is None or slot.side == "all":
+        trajectory = palpation_trajectory(scene.anatomy, rate_hz=rate_hz)
+    else:  # one finger of several, on its side of the spine, in step with the others
+        sites = slot.sites(scene.anatomy)
+        trajectory = palpation_trajectory(
+            scene.anatomy, rate_hz=rate_hz, sites=sites, sweep=False, travel_s=PAIRED_TRAVEL_S
+        )
     return scripted_target("trajectory", scene.start, trajectory=trajectory, repeat=True)
 
 
@@ -306,4 +320,9 @@ def open_simulated(uri: DeviceURI, scene: Scene, rate_hz: float) -> HapticDevice
     g, hw, lim = scene.geometry, scene.hardware, scene.limits
     script = uri.options.get("script", "hold")
     target = scene_target(script, scene, speed=uri.number("speed", 0.05, "m/s"), rate_hz=rate_hz)
-    return SimulatedDevice(g, hw, lim, FingerPhysics(g, hw, lim, scene.start, target), rate_hz)
+    start, placement = scene.start, scene.placement
+    if not placement.identity:  # the scene's points are the world's; the finger is the device's
+        start = placement.to_device(start)
+        world_target = target
+        target = lambda t: placement.point_to_device(world_target(t))  # noqa: E731
+    return SimulatedDevice(g, hw, lim, FingerPhysics(g, hw, lim, start, target), rate_hz)

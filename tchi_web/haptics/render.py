@@ -18,6 +18,7 @@ returns a `Contact`; all of it runs on Python floats, for a servo loop at 1-10 k
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -38,6 +39,7 @@ __all__ = [
     "Ramp",
     "Region",
     "Tissue",
+    "another_finger",
 ]
 
 _EPS = 1e-12
@@ -579,3 +581,11 @@ def _unit(v: VecLike, name: str) -> Vec3:
     if len(v) != 3 or not math.isfinite(norm) or norm == 0.0:
         raise ParameterError(f"{name} must be a finite non-zero 3-vector, got {list(v)}")
     return float(v[0]) / norm, float(v[1]) / norm, float(v[2]) / norm
+
+
+def another_finger(renderer):
+    """A renderer for another finger on the same object: a shallow copy, which shares the
+    read-only parts (the mesh index, the tissue, the bone depth) and starts its own proxy state
+    at its next ``reset``. A renderer with per-finger state must keep it in attributes that
+    ``reset`` and ``step`` assign (as `ProxyMesh` does), or define ``__copy__``."""
+    return copy.copy(renderer)

@@ -13,13 +13,14 @@ cable tensions (always inside the limits) that a device would get.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -38,6 +39,7 @@ from tchi_web.core import (
     map_force_floats,
 )
 from tchi_web.core.extensions import load_entry_points
+from tchi_web.core.placement import Placement
 from tchi_web.haptics.anatomy import Anatomy
 from tchi_web.haptics.objects import (
     OBJECT_TYPES,
@@ -50,13 +52,22 @@ from tchi_web.haptics.objects import (
     checked,
     parse_friction,
 )
-from tchi_web.haptics.render import DEFAULT_MATERIAL, Contact, Material, Region, Tissue
+from tchi_web.haptics.render import (
+    DEFAULT_MATERIAL,
+    Contact,
+    Material,
+    Region,
+    Tissue,
+    another_finger,
+)
 
 __all__ = [
+    "CLEARANCE_M",
     "SCENES",
     "TOUCH_RADIUS_M",
     "ContactMetrics",
     "ContactTotals",
+    "DeviceSlot",
     "HapticPipeline",
     "HapticStep",
     "Scene",
@@ -72,6 +83,36 @@ SCENES = Path(__file__).resolve().parents[1] / "scenes"
 """The folder of the bundled scene files: package data (in a checkout, a link to ``scenes/``)."""
 DEFAULT_START_M = (-0.3, 0.25, -0.3)
 """The fingertip's start when a scene gives none, m."""
+DEVICE_NAME = "tchi"
+"""The name of a scene's one device when it lists none."""
+Side = Literal["all", "left", "right"]
+SIDES: tuple[Side, ...] = ("all", "left", "right")
+CLEARANCE_M = 0.01
+"""The clearance two devices' cables and fingertips keep by default, m ([interference])."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class DeviceSlot:
+    """One device of a scene: its name, where its frame {0} sits in the world, its base, its
+    hardware and limits, and its fingertip's start (world, m). A scene without ``[[devices]]``
+    has one, named `DEVICE_NAME`, placed at the world's origin."""
+
+    name: str
+    placement: Placement
+    geometry: Geometry
+    hardware: HardwareSpec
+    limits: TensionLimits
+    start: np.ndarray
+    explicit: frozenset[str] = frozenset()
+    side: Side = "all"
+    """Which of the back's candidate sites this finger palpates: those of the "left" or the
+    "right" of the spine, or "all"."""
+
+    def sites(self, anatomy: Anatomy) -> list[str]:
+        """The names of the candidate sites this finger palpates."""
+        if self.side == "all":
+            return list(anatomy.sites)
+        return [n for n in anatomy.sites if n.endswith(f" {self.side}")]
 
 
 @dataclass(kw_only=True)
@@ -94,6 +135,46 @@ class Scene:
     explicit: frozenset[str] = frozenset()
     """The ``hardware.*`` and ``limits.*`` keys the file sets: a live device's own record
     (protocol v1.1's DEVICE_INFO) must match them, and fills in the rest."""
+    placement: Placement = dataclasses.field(default_factory=Placement)
+    """Where the device's frame {0} sits in the world (identity with one device): the
+    geometry, the cable lengths and the tensions are the device's; positions and forces are
+    the world's."""
+    devices: tuple[DeviceSlot, ...] = ()
+    """Every device, in the file's order (one, named `DEVICE_NAME`, when it lists none); the
+    scene's own geometry, hardware, limits and start are the first one's."""
+    clearance_m: float = CLEARANCE_M
+    """The least distance two devices' cables (and fingertips) keep, m; closer is marked."""
+
+    @property
+    def device_names(self) -> tuple[str, ...]:
+        return tuple(d.name for d in self.devices)
+
+    def for_device(self, name: str) -> Scene:
+        """The scene as device ``name`` renders it: its base, hardware, limits, start and
+        placement, and every object with a renderer of its own (its own proxy on the same
+        tissue), so that several fingers touch one scene at once.
+
+        Raises:
+            SceneError: no device of that name.
+        """
+        slots = {d.name: d for d in self.devices}
+        if name not in slots:
+            raise SceneError(f"no device {name!r} in the scene (its devices: {', '.join(slots)})")
+        slot = slots[name]
+        objects = [copy.copy(o) for o in self.objects]
+        for obj in objects:
+            obj.renderer = another_finger(obj.renderer)
+        return dataclasses.replace(
+            self,
+            geometry=slot.geometry,
+            hardware=slot.hardware,
+            limits=slot.limits,
+            start=slot.start,
+            explicit=slot.explicit,
+            placement=slot.placement,
+            devices=(slot,),
+            objects=objects,
+        )
 
     def set_regions(self, regions) -> None:
         """Replace the compliance regions (`Region`) of every object that takes them."""
@@ -231,14 +312,21 @@ def render_force(
     `map_force_floats`, eqs. 9-20) of the force ``commanded`` (N; the servo loop's ramped
     ``desired``) at the fingertip ``x`` (m) with the scene's limits and strategy, tensions
     clamped to the limits; ``desired`` is the scene's force, as recorded. None on the base plane
-    y = 0, where no force can be rendered."""
-    lim = scene.limits
+    y = 0, where no force can be rendered. Positions and forces are the world's; with a
+    `Placement` other than the identity (a scene with several devices) the filter runs in the
+    device's frame."""
+    lim, placement = scene.limits, scene.placement
+    at, asked = x, commanded
+    if not placement.identity:  # the filter runs in the device's frame {0}
+        at, asked = placement.point_to_device(x), placement.vector_to_device(commanded)
     try:
         r, tensions, _, saturated, feasible = map_force_floats(
-            scene.geometry, *x, *commanded, lim.t_min, lim.t_max, scene.strategy
+            scene.geometry, *at, *asked, lim.t_min, lim.t_max, scene.strategy
         )
     except SingularPoseError:
         return None
+    if not placement.identity:
+        r = placement.vector_to_world(r)
     lo, hi = lim.t_min, lim.t_max
     t1, t2, t3 = tensions
     return HapticStep(
@@ -450,12 +538,7 @@ def load_scene(path: str | Path) -> Scene:
     explicit = frozenset(f"hardware.{k}" for k in hardware_table.data) | frozenset(
         f"limits.{k}" for k in lim.data
     )
-    t_min = lim.number("t_min", hardware.t_min, low=0.0)
-    t_max = lim.number("t_max", hardware.t_max, positive=True)
-    lim.done()
-    if t_max > hardware.t_max + 1e-9:
-        lim.fail("t_max", f"{t_max} N is more than the motors allow ({hardware.t_max:.3f} N)")
-    limits = checked(lim, "t_max", lambda: TensionLimits(t_min=t_min, t_max=t_max))
+    limits = _limits(lim, hardware)
 
     rendering = root.table("rendering")
     strategy: Strategy = rendering.text("strategy", "nearest", STRATEGIES)  # type: ignore[assignment]
@@ -492,23 +575,44 @@ def load_scene(path: str | Path) -> Scene:
     if regions and not any(o.takes_regions for o in objects):
         root.fail("compliance", "compliance regions need a back object")
 
-    start = _start(root.table("fingertip"), geometry, anatomy)
+    fingertip = root.table("fingertip")
+    start = _start(fingertip, geometry, anatomy, Placement())
+    slots = _devices(root, geometry, hardware_table.data, lim.data, fingertip.data, anatomy)
+    if not slots:
+        slots = (
+            DeviceSlot(
+                name=DEVICE_NAME,
+                placement=Placement(),
+                geometry=geometry,
+                hardware=hardware,
+                limits=limits,
+                start=start,
+                explicit=explicit,
+            ),
+        )
+    interference = root.table("interference")
+    clearance = interference.number("clearance", CLEARANCE_M, low=0.0, high=1.0)
+    interference.done()
     demo_table = root.table("demo")
     demo_force = demo_table.vector("force", None) if "force" in demo_table.data else None
     caption = demo_table.text("caption", "")
     demo_table.done()
     show = root.flag("show_regions", False)
     root.done()
+    first = slots[0]
     scene = Scene(
         path=path,
         title=title,
-        geometry=geometry,
-        hardware=hardware,
-        limits=limits,
+        geometry=first.geometry,
+        hardware=first.hardware,
+        limits=first.limits,
         strategy=strategy,
         objects=objects,
-        explicit=explicit,
-        start=start,
+        explicit=first.explicit,
+        start=first.start,
+        placement=first.placement,
+        devices=slots,
+        clearance_m=clearance,
         regions=regions,
         show_regions=show,
         anatomy=anatomy,
@@ -577,8 +681,81 @@ def _regions(root: SceneTable, anatomy: Anatomy | None) -> list[Region]:
     return regions
 
 
-def _start(table: SceneTable, geometry: Geometry, anatomy: Anatomy | None) -> np.ndarray:
-    """The fingertip's start: a point, cable lengths, or a landmark and a clearance, m."""
+def _limits(lim: SceneTable, hardware: HardwareSpec) -> TensionLimits:
+    t_min = lim.number("t_min", hardware.t_min, low=0.0)
+    t_max = lim.number("t_max", hardware.t_max, positive=True)
+    lim.done()
+    if t_max > hardware.t_max + 1e-9:
+        lim.fail("t_max", f"{t_max} N is more than the motors allow ({hardware.t_max:.3f} N)")
+    return checked(lim, "t_max", lambda: TensionLimits(t_min=t_min, t_max=t_max))
+
+
+def _devices(
+    root: SceneTable,
+    geometry: Geometry,
+    hardware: dict,
+    limits: dict,
+    fingertip: dict,
+    anatomy: Anatomy | None,
+) -> tuple[DeviceSlot, ...]:
+    """The scene's ``[[devices]]``: each a name, its placement (``origin``, m, and ``yaw_deg``
+    about y), and its own ``lx``/``lz``, ``[devices.hardware]``, ``[devices.limits]`` and
+    ``start``/``clearance``/``lengths`` over the scene's ``[device]``, ``[hardware]``,
+    ``[limits]`` and ``[fingertip]``."""
+    slots: list[DeviceSlot] = []
+    for table in root.tables("devices"):
+        name = table.text("name", REQUIRED)
+        if not name.strip() or any(c in name for c in "/=\n"):
+            table.fail(
+                "name", f"must be a non-empty name without '/', '=' or a newline, got {name!r}"
+            )
+        if any(d.name == name for d in slots):
+            table.fail("name", f"{name!r} is used by another device")
+        placement = Placement(
+            origin_m=table.vector("origin", (0.0, 0.0, 0.0)),
+            yaw_rad=math.radians(table.number("yaw_deg", 0.0, low=-360.0, high=360.0)),
+        )
+        g = Geometry(
+            lx=table.number("lx", geometry.lx, positive=True, high=10.0),
+            lz=table.number("lz", geometry.lz, positive=True, high=10.0),
+        )
+        own_hw, own_lim = table.table("hardware"), table.table("limits")
+        hw_table = SceneTable(own_hw.file, own_hw.where, {**hardware, **own_hw.data})
+        lim_table = SceneTable(own_lim.file, own_lim.where, {**limits, **own_lim.data})
+        hw = _hardware(hw_table)
+        lim = _limits(lim_table, hw)
+        keys = ("start", "clearance", "lengths")
+        own_start = {k: table.data[k] for k in keys if k in table.data}
+        table.used.update(keys)
+        start_table = SceneTable(table.file, table.where, own_start or dict(fingertip))
+        start = _start(start_table, g, anatomy, placement)
+        side: Side = table.text("sites", "all", SIDES)  # type: ignore[assignment]
+        if side != "all" and anatomy is None:
+            table.fail("sites", "names the back's sites, but the scene has no back")
+        table.done()
+        explicit = frozenset(f"hardware.{k}" for k in hw_table.data) | frozenset(
+            f"limits.{k}" for k in lim_table.data
+        )
+        slots.append(
+            DeviceSlot(
+                name=name,
+                placement=placement,
+                geometry=g,
+                hardware=hw,
+                limits=lim,
+                start=start,
+                explicit=explicit,
+                side=side,
+            )
+        )
+    return tuple(slots)
+
+
+def _start(
+    table: SceneTable, geometry: Geometry, anatomy: Anatomy | None, placement: Placement
+) -> np.ndarray:
+    """The fingertip's start in the world: a point, cable lengths (the device's), or a landmark
+    and a clearance, m."""
     value = table.raw("start", None)
     marks = {} if anatomy is None else {**anatomy.landmarks, **anatomy.sites}
     if "lengths" in table.data:
@@ -586,7 +763,7 @@ def _start(table: SceneTable, geometry: Geometry, anatomy: Anatomy | None) -> np
             table.fail("lengths", "give either start or lengths, not both")
         lengths = table.vector("lengths")
         try:
-            start = forward_kinematics(geometry, lengths)
+            start = placement.to_world(forward_kinematics(geometry, lengths))
         except TchiError as exc:
             table.fail("lengths", str(exc))
     elif isinstance(value, str):
@@ -597,7 +774,7 @@ def _start(table: SceneTable, geometry: Geometry, anatomy: Anatomy | None) -> np
     else:
         start = np.asarray(table.vector("start", DEFAULT_START_M))
         table.used.add("clearance")
-    if start[1] <= 0.0:
+    if placement.to_device(start)[1] <= 0.0:
         table.fail("start", f"must have y > 0 (in front of the base), got {start.tolist()}")
     table.done()
     return start

@@ -72,6 +72,8 @@ def palpation_trajectory(
     rate_hz: float = 1000.0,
     depth_m: float = 0.005,
     sites: Sequence[str] | None = None,
+    sweep: bool = True,
+    travel_s: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A scripted palpation session on the back, as a student would do it.
 
@@ -80,6 +82,9 @@ def palpation_trajectory(
     off the skin to the next site (at most 0.8 m/s); then sweep down the midline from C7 to L5,
     3 mm deep, feeling the spinous processes, lift 20 mm in 0.2 s and return, 80 mm over the
     back, to the first site. The path is closed (it ends where it starts), so it can repeat.
+    Without ``sweep`` it goes from the last site back to the first, over the back. With
+    ``travel_s`` every move between sites takes that long (s), so that two fingers given the
+    two sides of the spine press each level at the same time.
 
     Returns:
         t: (N,) s, and positions: (N, 3) m, sampled at ``rate_hz``.
@@ -97,7 +102,8 @@ def palpation_trajectory(
         return a + s[:, None] * (b - a)
 
     def travel(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # in the air, at most 0.8 m/s
-        return ramp(a, b, max(0.3, 2.0 * float(np.linalg.norm(b - a))))
+        seconds = travel_s if travel_s is not None else 2.0 * float(np.linalg.norm(b - a))
+        return ramp(a, b, max(0.3, seconds))
 
     parts = []
     names = list(anatomy.sites) if sites is None else list(sites)
@@ -113,6 +119,13 @@ def palpation_trajectory(
         if parts:
             parts.append(travel(parts[-1][-1], out))
         parts += [ramp(out, pressed, 0.25), rub, ramp(rub[-1], out, 0.2)]
+    first = parts[0][0]
+    if not sweep:
+        up = np.asarray(anatomy.sites[names[-1]]["normal"]) + anatomy.sites[names[0]]["normal"]
+        over = 0.5 * (parts[-1][-1] + first) + 0.08 * up / np.linalg.norm(up)
+        parts += [travel(parts[-1][-1], over), travel(over, first), first[None, :]]
+        positions = np.concatenate(parts)
+        return np.arange(len(positions)) * dt, positions
     marks = [anatomy.landmarks[label] for label in anatomy.landmarks]
     line = []
     for a, b in itertools.pairwise(marks):
@@ -125,7 +138,6 @@ def palpation_trajectory(
     sweep = np.concatenate([ramp(line[i], line[i + 1], 0.0125) for i in range(len(line) - 1)])
     start = np.asarray(marks[0]["skin"]) + 0.02 * np.asarray(marks[0]["normal"])
     end = np.asarray(marks[-1]["skin"]) + 0.02 * np.asarray(marks[-1]["normal"])
-    first = parts[0][0]
     up = np.asarray(marks[-1]["normal"]) + np.asarray(anatomy.sites[names[0]]["normal"])
     over = 0.5 * (end + first) + 0.08 * up / np.linalg.norm(up)  # clear of the back
     parts += [travel(parts[-1][-1], start), ramp(start, line[0], 0.3), sweep]
