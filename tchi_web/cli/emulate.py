@@ -32,24 +32,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=number, default=1000.0, help="firmware rate, Hz (1000)")
     p.add_argument("--watchdog", type=number, default=0.020, help="watchdog period, s (0.020)")
     p.add_argument("--monitor", default=None, help="udp://HOST:PORT that gets every sample too")
+    p.add_argument(
+        "--device",
+        default=None,
+        help="on a scene with several devices, which one this is (its name in the scene's "
+        "[[devices]]; default the first): its base, limits, start and sites",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from tchi_web.devices.emulator import DeviceEmulator
     from tchi_web.devices.registry import DeviceError, listen_transport, parse_device_uri
-    from tchi_web.devices.simulated import FingerPhysics, scene_target
+    from tchi_web.devices.simulated import scene_physics
     from tchi_web.haptics.scene import load_scene
 
     scene = load_scene(scene_path(args.scene))
+    if args.device is not None or len(scene.devices) > 1:
+        name = args.device or scene.devices[0].name
+        if name not in scene.device_names:
+            raise UsageError(
+                f"tchi-web emulate: --device {name!r}: the scene's devices are "
+                f"{', '.join(scene.device_names)}"
+            )
+        scene = scene.for_device(name)
     if args.script == "palpate" and scene.anatomy is None:
         raise UsageError("tchi-web emulate: --script palpate needs a scene with the back")
-    physics = FingerPhysics(
-        scene.geometry,
-        scene.hardware,
-        scene.limits,
-        scene.start,
-        scene_target(args.script, scene),
-    )
+    physics = scene_physics(scene, args.script)
     monitor = None
     if args.monitor:
         uri = parse_device_uri(args.monitor)

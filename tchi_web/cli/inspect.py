@@ -26,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tchi_web.haptics.scene import load_scene, scene_report
+    from tchi_web.haptics.scene import FINGERS_APART_M, load_scene, scene_report
 
     args.scene = scene_path(args.scene)
     scene = load_scene(args.scene)
@@ -58,6 +58,32 @@ def run(args: argparse.Namespace) -> int:
         )
         if "mesh" in entry:
             print(f"           mesh: {entry['mesh']['summary']}")
+    for entry in result["devices"] if len(result["devices"]) > 1 else []:
+        where = ", ".join(f"{c:+.3f}" for c in entry["origin_m"])
+        line = (
+            f"device     {entry['name']}: B2 at ({where}) m, turned {entry['yaw_deg']:g} deg; "
+            f"Lx = {entry['geometry']['lx']:g} m, Lz = {entry['geometry']['lz']:g} m"
+        )
+        if "skin_feasible_share" in entry:
+            line += (
+                f"; a {args.force:g} N push renderable on {100 * entry['skin_feasible_share']:.1f}%"
+                f" of the skin and at {entry['sites_feasible']} of its {entry['sites_total']} "
+                f"sites ({entry['sites']})"
+            )
+        print(line)
+        if "levels" in entry:
+            levels = ", ".join(f"{k} {1e3 * v:.0f}" for k, v in entry["levels"].items())
+            print(f"clearance  both fingers at a level (mm): {levels}")
+        if "interference" in entry:
+            m = entry["interference"]
+            limit = f"{1e3 * m['clearance_m']:.0f} mm"
+            print(
+                f"clearance  over {m['pairs']} pairs of skin points (fingers "
+                f"{1e3 * FINGERS_APART_M:.0f} mm apart or more): "
+                f"{100 * m['too_close_share']:.1f}% closer than {limit}, closest "
+                f"{1e3 * m['closest_m']:.1f} mm; with each finger on its own side of the spine: "
+                f"{100 * m['own_sides_too_close_share']:.1f}% of {m['own_sides_pairs']} pairs"
+            )
     print(f"triangles  {scene.triangles} drawn")
     if landmarks:
         print("landmarks  " + " ".join(landmarks) + f"; {len(sites)} candidate sites")

@@ -33,6 +33,7 @@ from tchi_web.core.placement import (
     THIMBLE_RADIUS_M,
     Approach,
     Placement,
+    clearances,
     closest_approach,
     segment_distances,
 )
@@ -62,6 +63,7 @@ __all__ = [
     "available_force_set",
     "cable_tensions",
     "check_force",
+    "clearances",
     "closest_approach",
     "evaluate_workspace",
     "feasible_forces",

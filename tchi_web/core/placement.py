@@ -23,7 +23,14 @@ import numpy as np
 from tchi_web.core.errors import ParameterError
 from tchi_web.core.model import Geometry
 
-__all__ = ["THIMBLE_RADIUS_M", "Approach", "Placement", "closest_approach", "segment_distances"]
+__all__ = [
+    "THIMBLE_RADIUS_M",
+    "Approach",
+    "Placement",
+    "clearances",
+    "closest_approach",
+    "segment_distances",
+]
 
 THIMBLE_RADIUS_M = 0.011
 """Radius of the thimble at the fingertip, m (a thimble is about 20 mm across)."""
@@ -181,3 +188,29 @@ def closest_approach(
     if b_on_a[k] < best.distance_m:
         best = Approach(float(b_on_a[k]), ("fingertip", f"cable {k + 1}"))
     return best
+
+
+def clearances(
+    bases_a, tips_a, bases_b, tips_b, *, fingertip_radius_m: float = THIMBLE_RADIUS_M
+) -> np.ndarray:
+    """`closest_approach`'s distance for many poses at once: device A's fingertip at each of
+    ``tips_a`` with device B's at the matching row of ``tips_b``.
+
+    Args:
+        bases_a, bases_b: (3, 3) base points in the world, m.
+        tips_a, tips_b: (N, 3) fingertips, m.
+    Returns:
+        (N,) least distances, m.
+    """
+    bases_a, bases_b = np.asarray(bases_a, float), np.asarray(bases_b, float)
+    tips_a = np.asarray(tips_a, float).reshape(-1, 3)
+    tips_b = np.asarray(tips_b, float).reshape(-1, 3)
+    a0 = bases_a[None, :, None, :]  # (1, 3, 1, 3): cable i of A
+    a1 = tips_a[:, None, None, :]
+    b0 = bases_b[None, None, :, :]  # (1, 1, 3, 3): cable j of B
+    b1 = tips_b[:, None, None, :]
+    cables = segment_distances(a0, a1, b0, b1).reshape(len(tips_a), 9).min(axis=1)
+    pa, pb = tips_a[:, None, :], tips_b[:, None, :]
+    a_on_b = segment_distances(bases_a[None], pa, pb, pb).min(axis=1) - fingertip_radius_m
+    b_on_a = segment_distances(bases_b[None], pb, pa, pa).min(axis=1) - fingertip_radius_m
+    return np.minimum(cables, np.minimum(a_on_b, b_on_a))

@@ -38,6 +38,7 @@ __all__ = [
     "SimulatedDevice",
     "check_simulated",
     "open_simulated",
+    "scene_physics",
     "scene_target",
     "scripted_target",
 ]
@@ -315,14 +316,24 @@ def check_simulated(uri: DeviceURI) -> None:
     uri.number("speed", 0.05, "m/s")
 
 
-def open_simulated(uri: DeviceURI, scene: Scene, rate_hz: float) -> HapticDevice:
-    """The ``sim`` device for a scene: the simulated finger follows the URI's script."""
+def scene_physics(
+    scene: Scene, script: str, *, speed: float = 0.05, rate_hz: float = 1000.0
+) -> FingerPhysics:
+    """The simulated finger of a scene's device, its user following ``script``
+    (`scene_target`): the scene's points are the world's, the finger moves in the device's
+    frame {0} (`Scene.placement`)."""
     g, hw, lim = scene.geometry, scene.hardware, scene.limits
-    script = uri.options.get("script", "hold")
-    target = scene_target(script, scene, speed=uri.number("speed", 0.05, "m/s"), rate_hz=rate_hz)
+    target = scene_target(script, scene, speed=speed, rate_hz=rate_hz)
     start, placement = scene.start, scene.placement
-    if not placement.identity:  # the scene's points are the world's; the finger is the device's
+    if not placement.identity:
         start = placement.to_device(start)
         world_target = target
         target = lambda t: placement.point_to_device(world_target(t))  # noqa: E731
-    return SimulatedDevice(g, hw, lim, FingerPhysics(g, hw, lim, start, target), rate_hz)
+    return FingerPhysics(g, hw, lim, start, target)
+
+
+def open_simulated(uri: DeviceURI, scene: Scene, rate_hz: float) -> HapticDevice:
+    """The ``sim`` device for a scene: the simulated finger follows the URI's script."""
+    script = uri.options.get("script", "hold")
+    physics = scene_physics(scene, script, speed=uri.number("speed", 0.05, "m/s"), rate_hz=rate_hz)
+    return SimulatedDevice(scene.geometry, scene.hardware, scene.limits, physics, rate_hz)

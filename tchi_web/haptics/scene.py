@@ -34,6 +34,7 @@ from tchi_web.core import (
     TensionLimits,
     Vec3,
     VecLike,
+    clearances,
     feasible_forces,
     forward_kinematics,
     map_force_floats,
@@ -74,6 +75,7 @@ __all__ = [
     "SceneError",
     "SceneObject",
     "contact_totals",
+    "devices_report",
     "load_scene",
     "render_force",
     "scene_report",
@@ -481,6 +483,7 @@ def scene_report(scene: Scene, force_n: float = 2.0) -> dict[str, Any]:
     return {
         "scene": str(scene.path),
         "title": scene.title,
+        "devices": devices_report(scene, force_n),
         "geometry": {"lx": scene.geometry.lx, "lz": scene.geometry.lz},
         "limits": {"t_min": scene.limits.t_min, "t_max": scene.limits.t_max},
         "strategy": scene.strategy,
@@ -495,6 +498,107 @@ def scene_report(scene: Scene, force_n: float = 2.0) -> dict[str, Any]:
         "start": scene.start.tolist(),
         "contact_force_n": force_n,
     }
+
+
+INTERFERENCE_SAMPLES = 400
+"""Skin points each device's fingertip is tried at when `devices_report` maps interference."""
+FINGERS_APART_M = 0.04
+"""Two fingertips closer than this (m, two thimbles side by side) are not a pose the map tries."""
+
+
+def devices_report(scene: Scene, force_n: float = 2.0) -> list[dict[str, Any]]:
+    """Each device of a scene (see ``tchi-web inspect``): its name, placement, base and
+    sites, the share of the skin where a push of ``force_n`` N along the normal is renderable
+    for it, and how many of its sites; with two or more devices, the first two's clearance
+    (`clearances`) with both fingertips on the skin at the two sides of each level, and a map
+    over pairs of skin points (`INTERFERENCE_SAMPLES` each, at least `FINGERS_APART_M` apart):
+    the share of pairs closer than the scene's clearance, and the closest pair."""
+    out: list[dict[str, Any]] = []
+    anatomy = scene.anatomy
+    skin = None
+    if anatomy is not None:
+        skin = (np.asarray(anatomy.skin.vertices), np.asarray(anatomy.skin.vertex_normals))
+    for slot in scene.devices:
+        pl = slot.placement
+        entry: dict[str, Any] = {
+            "name": slot.name,
+            "origin_m": list(pl.origin_m),
+            "yaw_deg": math.degrees(pl.yaw_rad),
+            "geometry": {"lx": slot.geometry.lx, "lz": slot.geometry.lz},
+            "sites": slot.side,
+        }
+        if skin is not None and anatomy is not None:
+            v, n = skin
+            ok = feasible_forces(
+                slot.geometry, pl.to_device(v), pl.to_device_vector(force_n * n), slot.limits
+            )
+            entry["skin_feasible_share"] = float(ok.mean())
+            names = slot.sites(anatomy)
+            points = np.array([anatomy.sites[k]["skin"] for k in names])
+            normals = np.array([anatomy.sites[k]["normal"] for k in names])
+            at_sites = feasible_forces(
+                slot.geometry,
+                pl.to_device(points),
+                pl.to_device_vector(force_n * normals),
+                slot.limits,
+            )
+            entry["sites_feasible"] = int(at_sites.sum())
+            entry["sites_total"] = len(names)
+        out.append(entry)
+    if len(scene.devices) < 2 or skin is None or anatomy is None:
+        return out
+    a, b = scene.devices[0], scene.devices[1]
+    bases_a, bases_b = a.placement.base_points(a.geometry), b.placement.base_points(b.geometry)
+    side_a = a.side if a.side != "all" else "left"
+    side_b = b.side if b.side != "all" else "right"
+    levels = [k.split()[0] for k in anatomy.sites if k.endswith(f" {side_a}")]
+    pairs = [
+        (level, f"{level} {side_a}", f"{level} {side_b}")
+        for level in levels
+        if f"{level} {side_b}" in anatomy.sites
+    ]
+    if pairs:
+        tips_a = np.array([anatomy.sites[x]["skin"] for _, x, _ in pairs])
+        tips_b = np.array([anatomy.sites[y]["skin"] for _, _, y in pairs])
+        at_levels = clearances(bases_a, tips_a, bases_b, tips_b)
+        out[0]["levels"] = {
+            level: float(c) for (level, _, _), c in zip(pairs, at_levels, strict=True)
+        }
+    v = skin[0]
+    pick = np.linspace(0, len(v) - 1, INTERFERENCE_SAMPLES).astype(int)
+    points = v[pick]
+    i, j = np.meshgrid(np.arange(len(points)), np.arange(len(points)), indexing="ij")
+    apart = np.linalg.norm(points[i] - points[j], axis=-1) >= FINGERS_APART_M
+    i, j = i[apart], j[apart]
+    c = clearances(bases_a, points[i], bases_b, points[j])
+    worst = int(np.argmin(c))
+    # each finger on its own side of the spine: the pose the two-thumb task uses
+    left = np.array([anatomy.sites[k]["skin"] for k in anatomy.sites if k.endswith(" left")])
+    right = np.array([anatomy.sites[k]["skin"] for k in anatomy.sites if k.endswith(" right")])
+    across = (left.mean(axis=0) - right.mean(axis=0)) * (1 if side_a == "left" else -1)
+    across /= np.linalg.norm(across)
+    middle = 0.5 * (left.mean(axis=0) + right.mean(axis=0))
+    lateral = (points - middle) @ across  # m towards A's side
+    own = (lateral[i] > 0.0) & (lateral[j] < 0.0)
+    too_close = c < scene.clearance_m
+    per_point = np.array(
+        [too_close[i == k].mean() if np.any(i == k) else 0.0 for k in range(len(points))]
+    )
+    out[0]["interference"] = {
+        "with": b.name,
+        "clearance_m": scene.clearance_m,
+        "pairs": len(c),
+        "too_close_share": float(np.mean(too_close)),
+        "own_sides_pairs": int(own.sum()),
+        "own_sides_too_close_share": float(np.mean(too_close[own])) if own.any() else 0.0,
+        "closest_m": float(c[worst]),
+        "closest_at": [points[i[worst]].tolist(), points[j[worst]].tolist()],
+        "map": {
+            "points": points.tolist(),
+            "too_close_share": per_point.round(4).tolist(),
+        },
+    }
+    return out
 
 
 # ----------------------------------------------------------------------------- loading
