@@ -29,6 +29,7 @@ import viser
 
 from tchi_web.app.station import Display
 from tchi_web.core import THIMBLE_RADIUS_M, Geometry, ParameterError, TensionLimits
+from tchi_web.devices.recording import device_path
 from tchi_web.haptics.scene import Scene
 
 __all__ = [
@@ -242,7 +243,7 @@ class SceneView:
         """Draw into ``server``'s shared scene, or into one browser's own (a `ClientHandle`:
         the session viewer, where each browser plays its own recording), lit as ``lighting``
         says (`Lighting`). ``devices``: each device's scene (`Scene.for_device`) when there
-        are several; each is drawn under ``/tchi/<name>`` (`node_prefix`)."""
+        are several; each is drawn under ``/tchi/<name>`` (`device_path`)."""
         check_lighting(lighting)
         self.arrow_m_per_n = ARROW_M_PER_N if scene.anatomy is not None else DEMO_ARROW_M_PER_N
         self.default_view: View = "Student" if scene.anatomy is not None else "Device"
@@ -282,7 +283,7 @@ class SceneView:
             DeviceNodes(
                 api,
                 view,
-                prefix=node_prefix(view.devices[0].name) if several else "/tchi",
+                prefix=device_path(view.devices[0].name) if several else "/tchi",
                 draggable=draggable,
                 show_force_set=show_force_set,
                 radius=FINGERTIP_M if scene.anatomy is not None else DEMO_FINGERTIP_M,
@@ -394,11 +395,6 @@ class SceneView:
         """Move device number ``device``'s dynamic nodes to the display state (call inside
         ``server.atomic()``), at the view's arrow scale."""
         self.devices[device].update(d, self.arrow_m_per_n)
-
-
-def node_prefix(name: str) -> str:
-    """Where a device of several is drawn: ``/tchi/<name>``, spaces as underscores."""
-    return "/tchi/" + "_".join(name.split())
 
 
 class DeviceNodes:

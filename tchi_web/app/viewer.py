@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import io
+import math
 import secrets
 import socket
 import sys
@@ -36,7 +37,7 @@ import tempfile
 import threading
 import time
 import traceback
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Literal, cast
@@ -47,17 +48,19 @@ import viser.uplot
 
 from tchi_web.app.panels import PLOT_COLOURS, verdict_text
 from tchi_web.app.view import Display, Lighting, SceneView, camera_pose, check_lighting
-from tchi_web.core import Geometry, TchiError, TensionLimits, check_force
+from tchi_web.core import Geometry, Placement, TchiError, TensionLimits, check_force
 from tchi_web.devices.recording import (
     LAYERS,
     MODES,
     Recording,
     RecordingError,
+    device_path,
     notes_path,
     read_recording,
     recordings_dir,
 )
 from tchi_web.devices.review import (
+    EVENT_KINDS,
     Event,
     column_envelopes,
     columns,
@@ -65,7 +68,7 @@ from tchi_web.devices.review import (
     find_events,
     normal_force,
 )
-from tchi_web.haptics.scene import SCENES, Scene, SceneError, load_scene
+from tchi_web.haptics.scene import SCENES, DeviceSlot, Scene, SceneError, load_scene
 
 __all__ = [
     "EXPORT_FORMATS",
@@ -121,25 +124,63 @@ class Review:
     scene: Scene
     t: np.ndarray
     scene_note: str = ""
+    device: str = ""
+    """The device's name when the recording has several ("" when it has one)."""
+    others: list[Review] = field(default_factory=list)
+    """The other devices' reviews (the recording's rows of each, `Recording.finger`)."""
+    whole: Recording | None = None
+    """With several devices, the recording of them all (``recording`` is this device's)."""
+
+    @property
+    def source(self) -> Recording:
+        """The recording as read, every device's rows (what the exports write)."""
+        return self.whole if self.whole is not None else self.recording
 
     @classmethod
     def open(cls, path: str | Path) -> Review:
         """Open ``path``; raises `RecordingError` (one line) when it is not a readable
-        recording or has no rows."""
+        recording or has no rows. With several devices it is the first device's review,
+        the others in `others`."""
         recording = read_recording(path)
         if len(recording) == 0:
             raise RecordingError(f"{path}: the recording has no rows")
         scene, note = _recorded_scene(recording.meta)
-        t = np.asarray(recording.data["t"], dtype=float) - float(recording.data["t"][0])
-        return cls(recording, scene, t, note)
+        devices = recording.devices
+        if len(devices) == 1:
+            t = np.asarray(recording.data["t"], dtype=float) - float(recording.data["t"][0])
+            return cls(recording, scene, t, note)
+        reviews = []
+        for k, entry in enumerate(devices):
+            finger = recording.finger(k)
+            if len(finger) == 0:
+                raise RecordingError(f"{path}: the recording has no rows of {entry['name']}")
+            t = np.asarray(finger.data["t"], dtype=float) - float(finger.data["t"][0])
+            view = _finger_scene(scene, entry)
+            reviews.append(cls(finger, view, t, note, device=str(entry["name"]), whole=recording))
+        reviews[0].others = reviews[1:]
+        return reviews[0]
+
+    @property
+    def fingers(self) -> list[Review]:
+        """Every device's review, this one first."""
+        return [self, *self.others]
 
     @cached_property
     def events(self) -> list[Event]:
-        """The events (`find_events`), their times from the first row, s."""
+        """The events (`find_events`), their times from the first row, s; with several
+        devices, every device's (its name first in the text; the notes once)."""
         t0 = float(self.recording.data["t"][0])
+        found = []
+        for k, review in enumerate(self.fingers):
+            for e in find_events(review.recording, t_max=review.scene.limits.t_max):
+                if k and e.kind in ("trial", "answer", "unrendered"):
+                    continue  # the notes are the session's, read with the first device
+                if review.device and e.kind not in ("trial", "answer", "unrendered"):
+                    e = replace(e, text=f"{review.device}: {e.text}")
+                found.append(e)
+        found.sort(key=lambda e: (e.t, EVENT_KINDS.index(e.kind)))
         return [
-            replace(e, t=e.t - t0, end_t=None if e.end_t is None else e.end_t - t0)
-            for e in find_events(self.recording, t_max=self.scene.limits.t_max)
+            replace(e, t=e.t - t0, end_t=None if e.end_t is None else e.end_t - t0) for e in found
         ]
 
     @property
@@ -169,8 +210,14 @@ class Review:
         desired = np.array([r["fd_x"], r["fd_y"], r["fd_z"]], dtype=float)
         rendered = np.array([r["fr_x"], r["fr_y"], r["fr_z"]], dtype=float)
         tensions = np.array([r["t1"], r["t2"], r["t3"]], dtype=float)
+        pl = self.scene.placement
         try:
-            check = check_force(self.scene.geometry, p, desired, self.scene.limits)
+            check = check_force(
+                self.scene.geometry,
+                pl.to_device(p),
+                pl.to_device_vector(desired),
+                self.scene.limits,
+            )
         except TchiError:  # on the base plane
             check = None
         return Display(p, desired, rendered, tensions, check, None)
@@ -240,6 +287,42 @@ def _recorded_scene(meta: dict) -> tuple[Scene, str]:
     except (KeyError, TypeError, ValueError, TchiError):
         note = "the recorded geometry or limits are unreadable: the scene's own are drawn"
     return scene, note
+
+
+def _finger_scene(world: Scene, entry: dict) -> Scene:
+    """One device's scene from its entry in a recording's header (`Recording.devices`): its
+    placement, geometry and limits as recorded, over the recording's scene."""
+    scene = copy.copy(world)
+    placement = entry.get("placement") or {}
+    try:
+        scene.placement = Placement(
+            origin_m=tuple(float(c) for c in placement.get("origin_m", (0.0, 0.0, 0.0))),
+            yaw_rad=math.radians(float(placement.get("yaw_deg", 0.0))),
+        )
+        g, lim = entry.get("geometry") or {}, entry.get("limits") or {}
+        if g:
+            scene.geometry = Geometry(lx=float(g["lx"]), lz=float(g["lz"]))
+        if lim:
+            scene.limits = TensionLimits(t_min=float(lim["t_min"]), t_max=float(lim["t_max"]))
+    except (KeyError, TypeError, ValueError, TchiError):
+        raise RecordingError(
+            f"the recording's header is damaged (device {entry.get('name')!r})"
+        ) from None
+    slot = world.devices[0]
+    named = {d.name: d for d in world.devices}
+    start = named[entry["name"]].start if entry.get("name") in named else slot.start
+    scene.start = start
+    scene.devices = (
+        DeviceSlot(
+            name=str(entry.get("name", "")),
+            placement=scene.placement,
+            geometry=scene.geometry,
+            hardware=scene.hardware,
+            limits=scene.limits,
+            start=start,
+        ),
+    )
+    return scene
 
 
 _SCENES: dict[str, Scene] = {}
@@ -336,10 +419,17 @@ class ClientPlayer:
     # ---------------------------------------------------------------- build
     def _build(self) -> None:
         s, client = self.review, self.client
+        several = len(s.fingers) > 1
         self.view = SceneView(
-            client, s.scene, draggable=False, show_force_set=False, lighting=self.viewer.lighting
+            client,
+            s.scene,
+            draggable=False,
+            show_force_set=False,
+            lighting=self.viewer.lighting,
+            devices=[r.scene for r in s.fingers] if several else None,
         )
-        self.view.update(s.display(0))  # the first frame goes out before the events are found
+        for k, review in enumerate(s.fingers):  # the first frame, before the events are found
+            self.view.update(review.display(0), k)
         api = client.scene
         self.compare_tip = api.add_icosphere(
             "/compare/fingertip", radius=0.009, color=COMPARE_COLOUR, visible=False
@@ -397,8 +487,30 @@ class ClientPlayer:
             )
         with gui.add_folder("At the cursor"):
             self.readout = gui.add_markdown("")
-        self.plots_folder = gui.add_folder("Plots")
+        self.plots_folder = gui.add_folder(f"Plots: {s.device}" if several else "Plots")
         self.plots: list[viser.GuiUplotHandle] = []
+        self.other_plots: list[tuple[Review, list[viser.GuiUplotHandle]]] = []
+        """The other devices' plots (a folder each), without a comparison."""
+        for review in s.others:
+            handles = []
+            with gui.add_folder(f"Plots: {review.device}"):
+                for title, names in SERIES:
+                    series = [viser.uplot.Series(label="t (s)")]
+                    for name, colour in zip(names, PLOT_COLOURS, strict=True):
+                        series.append(viser.uplot.Series(label=name, stroke=colour, width=1.5))
+                    series.append(viser.uplot.Series(label="now", stroke="#222222", width=2))
+                    handles.append(
+                        gui.add_uplot(
+                            tuple(np.zeros(2) for _ in series),
+                            tuple(series),
+                            title=title,
+                            aspect=1.8,
+                            scales={"x": {"time": False}},
+                            axes=({"label": "t (s)"}, {}),
+                            legend={"live": False},
+                        )
+                    )
+            self.other_plots.append((review, handles))
         self._add_plots()
         with gui.add_folder("Recordings"):
             files = self.viewer.files()
@@ -459,6 +571,7 @@ class ClientPlayer:
                 )
             self.plots.append(plot)
         self._plot_data = self._curves()
+        self._other_data = [plot_curves(r, *self.range) for r, _ in self.other_plots]
         self._draw_plots()
 
     def _marks(self) -> tuple[tuple[float, str], ...]:
@@ -473,8 +586,13 @@ class ClientPlayer:
         return plot_curves(self.review, *self.range, compare=self.compare, offset=self.offset)
 
     def _draw_plots(self) -> None:
-        k_now = None
-        for handle, (x, ys) in zip(self.plots, self._plot_data, strict=True):
+        self._draw_curves(self.plots, self._plot_data)
+        for (_, handles), data in zip(self.other_plots, self._other_data, strict=True):
+            self._draw_curves(handles, data)
+
+    def _draw_curves(self, plots, curves) -> None:
+        """Each plot's curves and the cursor's line."""
+        for handle, (x, ys) in zip(plots, curves, strict=True):
             lo = min(float(np.min(y)) for y in ys)
             hi = max(float(np.max(y)) for y in ys)
             pad = 0.05 * (hi - lo) if hi > lo else 0.5
@@ -495,9 +613,9 @@ class ClientPlayer:
         with self.lock:
             s = self.review
             self.cursor = float(np.clip(t, 0.0, s.duration_s))
-            k = s.row_at(self.cursor)
             with self.client.atomic():
-                self.view.update(s.display(k))
+                for device, review in enumerate(s.fingers):
+                    self.view.update(review.display(review.row_at(self.cursor)), device)
                 if self.compare is not None:
                     j = self.compare.row_at(self.cursor + self.offset)
                     self.compare_tip.position = tuple(self.compare.position(j))
@@ -506,7 +624,10 @@ class ClientPlayer:
                 f"**{self.cursor:.3f} s** of {s.duration_s:.3f} s"
                 f" · {'playing' if self.playing else 'paused'} at {self.speed:g}x"
             )
-            self.readout.content = s.readout(k)
+            self.readout.content = "  \n".join(
+                (f"**{r.device}**  \n" if r.device else "") + r.readout(r.row_at(self.cursor))
+                for r in s.fingers
+            )
             now = time.monotonic()
             if not self.playing or now - self._last_plot >= 1.0 / PLOT_PLAYING_HZ:
                 self._last_plot = now
@@ -571,6 +692,7 @@ class ClientPlayer:
         a, b = (float(v) for v in self.range_slider.value)
         self.range = (min(a, b), max(a, b))
         self._plot_data = self._curves()
+        self._other_data = [plot_curves(r, *self.range) for r, _ in self.other_plots]
         self._draw_trails()
         if not self.range[0] <= self.cursor <= self.range[1]:
             self.cursor = self.range[0]
@@ -581,6 +703,9 @@ class ClientPlayer:
         s, c = self.review, self.compare
         a, b = self.range
         self._show_trail("/viewer/trail", trail(s, s.rows(a, b)), 4.0)
+        for review in s.others:
+            drawn = trail(review, review.rows(a, b))
+            self._show_trail(f"/viewer/trails{device_path(review.device)[5:]}", drawn, 4.0)
         empty = (np.zeros((0, 2, 3)), np.zeros((0, 2, 3), dtype=np.uint8))
         rows = None if c is None else c.rows(a + self.offset, b + self.offset)
         drawn = empty if c is None or rows is None else trail(c, rows, COMPARE_COLOUR)
@@ -847,18 +972,31 @@ def export_html(
     with quiet:
         server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     try:
-        view = SceneView(server, review.scene, draggable=False, show_force_set=False)
-        segments, colours = trail(review, review.rows(t_from, t_to))
-        if len(segments):
-            server.scene.add_line_segments(
-                "/viewer/trail", segments, colours, thickness=3.0, thickness_units="screen"
-            )
-        k0 = review.row_at(t_from)
-        view.update(review.display(k0))
+        fingers = review.fingers
+        view = SceneView(
+            server,
+            review.scene,
+            draggable=False,
+            show_force_set=False,
+            devices=[r.scene for r in fingers] if len(fingers) > 1 else None,
+        )
+        for k, r in enumerate(fingers):
+            segments, colours = trail(r, r.rows(t_from, t_to))
+            if len(segments):
+                server.scene.add_line_segments(
+                    "/viewer/trail" if k == 0 else f"/viewer/trails{device_path(r.device)[5:]}",
+                    segments,
+                    colours,
+                    thickness=3.0,
+                    thickness_units="screen",
+                )
+        for k, r in enumerate(fingers):
+            view.update(r.display(r.row_at(t_from)), k)
         serializer = server.get_scene_serializer()
         frames = max(1, round((t_to - t_from) * fps))
         for i in range(frames + 1):
-            view.update(review.display(review.row_at(t_from + i / fps)))
+            for k, r in enumerate(fingers):
+                view.update(r.display(r.row_at(t_from + i / fps)), k)
             serializer.insert_sleep(1.0 / fps)
         Path(path).write_text(serializer.as_html())
     finally:
@@ -888,8 +1026,8 @@ def export_recording(
     t0 = float(review.recording.data["t"][0])
     t_to = review.duration_s if t_to is None else t_to
     if kind == "csv":
-        return review.recording.to_csv(path, t0 + t_from, t0 + t_to)
+        return review.source.to_csv(path, t0 + t_from, t0 + t_to)
     if kind == "mcap":
         events = _absolute(review.events, t0)
-        return export_mcap(review.recording, path, t0 + t_from, t0 + t_to, events=events)
+        return export_mcap(review.source, path, t0 + t_from, t0 + t_to, events=events)
     return export_html(review, path, t_from, t_to, fps=fps)

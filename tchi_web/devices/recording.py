@@ -58,6 +58,7 @@ __all__ = [
     "TickState",
     "add_note",
     "check_output",
+    "device_path",
     "notes_path",
     "prune_recordings",
     "read_notes",
@@ -154,7 +155,8 @@ _ROW = struct.Struct(
 )
 _CODED = {"mode": "modes", "layer": "layers", "object": "objects"}
 CSV_COLUMNS = tuple(c.name for c in COLUMNS)
-"""The CSV export's header: `COLUMNS` by name, the coded columns written as their names."""
+"""The CSV export's header: `COLUMNS` by name, the coded columns (and the device) written as
+their names."""
 
 
 def tick_values(
@@ -363,7 +365,7 @@ class Recording:
             )
         n = len(devices)
         whole = (len(self.data) // n) * n  # a crash can cut the last tick's rows short
-        meta = {**self.meta, **devices[k], "device": devices[k]["name"]}
+        meta = {**self.meta, **devices[k], "finger": devices[k]["name"]}
         return Recording(meta, self.data[k:whole:n], self.path, self.dropped_bytes)
 
     @property
@@ -403,6 +405,7 @@ class Recording:
         """Write `CSV_COLUMNS` of the rows between ``t_from`` and ``t_to`` (s), with names for
         the coded columns; returns the number of rows written."""
         names = {c: self.meta[key] for c, key in _CODED.items()}
+        names["device"] = [d.get("name", "") for d in self.devices]
         rows = self.data[self.rows_between(t_from, t_to)]
         header = [c for c in CSV_COLUMNS if c in rows.dtype.names]  # version 1: no device
         with open(path, "w", newline="") as f:
@@ -417,6 +420,12 @@ class Recording:
                         columns[k] = [known[i] if i < len(known) else "?" for i in columns[k]]
                 w.writerows(zip(*columns, strict=True))
         return len(rows)
+
+
+def device_path(name: str) -> str:
+    """Where a device of several lives in the app's 3D scene and an MCAP export's topics:
+    ``/tchi/<name>``, its spaces as underscores (``/tchi/left_thumb``)."""
+    return "/tchi/" + "_".join(name.split())
 
 
 def scene_meta(scene: Scene, *, views: Sequence[Scene] | None = None, **more) -> dict:

@@ -26,7 +26,7 @@ from typing import Literal, get_args
 
 import numpy as np
 
-from tchi_web.devices.recording import MODES, Recording, read_notes
+from tchi_web.devices.recording import MODES, Recording, device_path, read_notes
 
 __all__ = [
     "EVENT_KINDS",
@@ -379,15 +379,14 @@ def export_mcap(
     events: Sequence[Event] | None = None,
 ) -> int:
     """Write the rows between ``t_from`` and ``t_to`` (s) as an MCAP file (`MCAP_TOPICS`), with
-    the recording's header as metadata; returns the number of messages.
+    the recording's header as metadata; returns the number of messages. With several devices,
+    each has its own topics under its `device_path` (``/tchi/left_thumb/fingertip``...).
 
     Each message's log time is the recording's start (``started_unix_s`` of the header, 0
     without it) plus the row's ``t``, in ns.
     """
     from mcap.writer import Writer
 
-    rows = recording.rows_between(t_from, t_to)
-    data = recording.data[rows]
     start_ns = int(float(recording.meta.get("started_unix_s", 0.0)) * 1e9)
     codes = {
         "object": [json.dumps(o) for o in recording.meta.get("objects", [""])],
@@ -396,33 +395,48 @@ def export_mcap(
         "in_contact": ["false", "true"],
         "feasible": ["false", "true"],
     }
+    devices = recording.devices
+    several = len(devices) > 1
     count = 0
     with open(path, "wb") as f:
         writer = Writer(f)
         writer.start(profile="", library="tchi-web")
         header = {k: json.dumps(v) for k, v in recording.meta.items()}
         writer.add_metadata("tchi-web recording", header)
-        channels = {}
-        for topic, schema in MCAP_TOPICS.items():
-            sid = writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
-            channels[topic] = writer.register_channel(topic, "json", sid)
-        for lo in range(0, len(data), _CHUNK_ROWS):
-            chunk = data[lo : lo + _CHUNK_ROWS]
-            ns_of_t = np.round(np.asarray(chunk["t"]) * 1e9).astype(np.int64)
-            times = (ns_of_t + start_ns).tolist()  # integer ns: exact at 1e18
-            for topic, (template, names) in _TEMPLATES.items():
-                cols = []
-                for name in names:
-                    values = chunk[name].tolist()
-                    if name in codes:
-                        table = codes[name]
-                        values = [table[v] if v < len(table) else '""' for v in values]
-                    cols.append(values)
-                channel = channels[topic]
-                rows_of = zip(times, zip(*cols, strict=True), strict=True)
-                for seq, (ns, values) in enumerate(rows_of, start=lo):
-                    writer.add_message(channel, ns, (template % values).encode(), ns, seq)
-                count += len(times)
+        schemas = {
+            topic: writer.register_schema(
+                schema["title"], "jsonschema", json.dumps(schema).encode()
+            )
+            for topic, schema in MCAP_TOPICS.items()
+        }
+        channels = {
+            "/tchi/events": writer.register_channel("/tchi/events", "json", schemas["/tchi/events"])
+        }
+        for k, device in enumerate(devices):
+            finger = recording.finger(k) if several else recording
+            prefix = device_path(device["name"]) if several else "/tchi"
+            for topic in _TEMPLATES:
+                name = prefix + topic.removeprefix("/tchi")
+                channels[name] = writer.register_channel(name, "json", schemas[topic])
+            data = finger.data[finger.rows_between(t_from, t_to)]
+            for lo in range(0, len(data), _CHUNK_ROWS):
+                chunk = data[lo : lo + _CHUNK_ROWS]
+                ns_of_t = np.round(np.asarray(chunk["t"]) * 1e9).astype(np.int64)
+                times = (ns_of_t + start_ns).tolist()  # integer ns: exact at 1e18
+                for topic, (template, names) in _TEMPLATES.items():
+                    cols = []
+                    for column in names:
+                        values = chunk[column].tolist()
+                        if column in codes:
+                            table = codes[column]
+                            values = [table[v] if v < len(table) else '""' for v in values]
+                        cols.append(values)
+                    channel = channels[prefix + topic.removeprefix("/tchi")]
+                    rows_of = zip(times, zip(*cols, strict=True), strict=True)
+                    for seq, (ns, values) in enumerate(rows_of, start=lo):
+                        writer.add_message(channel, ns, (template % values).encode(), ns, seq)
+                    count += len(times)
+        data = recording.data[recording.rows_between(t_from, t_to)]
         t = np.asarray(data["t"])
         for e in events or ():
             if len(t) and t[0] <= e.t <= t[-1]:
