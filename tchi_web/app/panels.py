@@ -214,8 +214,18 @@ class Readout:
             )
         else:
             timing = "starting"
+        clearance = ""
+        if len(self.fingers) > 1:
+            d = loop.clearance_m
+            asked = self.station.world.clearance_m
+            clearance = (
+                f"  \ncables {1e3 * d:.1f} mm from the other device's "
+                f"({1e3 * asked:g} mm asked{'; TOO CLOSE' if d < asked else ''})"
+                if np.isfinite(d)
+                else ""
+            )
         return (
-            f"{timing}  \npriority {st.priority or '?'}; stale samples {st.stale}; "
+            f"{timing}{clearance}  \npriority {st.priority or '?'}; stale samples {st.stale}; "
             f"link {'LOST' if st.link_lost else 'ok'}; faults "
             f"{', '.join(st.faults) or 'none'}; recoveries {st.recoveries}"
             + (f"  \n{st.held_off} ({st.held_off_s:.1f} s)" if st.held_off_s > 0 else "")

@@ -151,6 +151,7 @@ class TchiApp:
             target=self._publish_forever, name="tchi-publish", daemon=True
         )
         self._watch = [_FaultWatch() for _ in self.fingers]  # what each device last told
+        self._too_close = False  # the devices' cables closer than the scene's clearance
         self._retained_at = time.monotonic()  # when the retention was last checked, s
         self._errors: set[str] = set()
 
@@ -371,7 +372,23 @@ class TchiApp:
                 panel.plot(histories[id(panel.station)])
         for finger, watch in zip(self.fingers, self._watch, strict=True):
             self._check_faults(finger, watch)
+        self._check_clearance()
         self._check_recording()
+
+    def _check_clearance(self) -> None:
+        """With several devices: when their cables come closer than the scene's clearance, a
+        notification in every page and a note in the recording, once per approach."""
+        if len(self.fingers) < 2 or self._stop.is_set():
+            return
+        d = self.station.loop.clearance_m
+        asked = self.station.world.clearance_m
+        close = bool(np.isfinite(d) and d < asked)
+        if close and not self._too_close:
+            names = " and ".join(f.name for f in self.fingers)
+            text = f"the cables of {names} are {1e3 * d:.1f} mm apart ({1e3 * asked:g} mm asked)"
+            self.notify_all("Cables too close", text, "yellow")
+            self.station.note("too close", text)
+        self._too_close = close
 
     def _check_faults(self, finger: Station, watch: _FaultWatch) -> None:
         """A notification to every page when a device faults, and when the loop has

@@ -102,8 +102,9 @@ class Trainer:
         with self.host.station.lock:
             if self.phase not in ("idle", "finished"):
                 raise TchiError(f"a session of {self.session.student} runs on this station")  # type: ignore[union-attr]
+            station = self.host.station
             self.session = TrainingSession(
-                self.host.station.scene,
+                station.world if len(station.fingers) > 1 else station.scene,
                 student=student,
                 kind=kind,
                 store=self.store,
@@ -136,14 +137,14 @@ class Trainer:
         self.feedback = None
         if session.finished:
             self.result = session.finish()
-            self.host.station.loop.send(SetRegions(()))
+            self._send(SetRegions(()))
             self.phase = "finished"
             for handle in self.markers.values():
                 handle.visible = False
             self.set_transparent(False)
             return
         trial = session.next_trial()
-        self.host.station.loop.send(SetRegions(tuple(self.host.station.scene.regions)))
+        self._send(SetRegions(tuple(session.scene.regions)))
         self.host.station.note(
             "trial",
             f"trial {trial.number} of {session.student}: {trial.difference:.0%} softer at "
@@ -177,8 +178,9 @@ class Trainer:
                 return
             start = self.trial_start
             elapsed = 0.0 if start is None else time.monotonic() - start
+            fingers = self.host.station.fingers
             metrics = (  # before the finger has left the skin, the trial has not started
-                self.host.station.loop.metrics(list(session.sites))
+                [f.loop.metrics(list(session.sites)) for f in fingers]
                 if self.phase == "trial"
                 else None
             )
@@ -209,11 +211,16 @@ class Trainer:
             if self.session is not None and self.phase not in ("idle", "finished"):
                 self.result = self.session.finish()
                 self.phase = "finished"
-                self.host.station.loop.send(SetRegions(()))
+                self._send(SetRegions(()))
                 for handle in self.markers.values():
                     handle.visible = False
                 self.set_transparent(False)
         self.host.sync_widgets()
+
+    def _send(self, command) -> None:
+        """A command to every finger's part of the servo loop."""
+        for finger in self.host.station.fingers:
+            finger.loop.send(command)
 
     def tick(self, step: HapticStep) -> None:
         """One published state (called at the app's update rate, under its lock): the trial
@@ -225,7 +232,7 @@ class Trainer:
         now = time.monotonic()
         if self.phase == "waiting" and not step.in_contact:
             self.phase, self.trial_start = "trial", now
-            self.host.station.loop.send(ResetMetrics())  # the servo process follows the trial
+            self._send(ResetMetrics())  # the servo process follows the trial, every finger
         if self.phase == "feedback" and self.feedback and not self.feedback.correct:
             dt = 0.0 if self._last_t is None else now - self._last_t
             truth = session.sites[self.feedback.true_site]

@@ -677,9 +677,13 @@ class LoopProcess:
             seq=int(r["seq"]),
         )
 
-    def clearance_m(self, k: int = 0) -> float:
-        """Device ``k``'s least distance to another device's cables at its last tick, m (NaN
-        with one device or before the first tick)."""
+    @property
+    def clearance_m(self) -> float:
+        """The first device's least distance to another device's cables at its last tick, m
+        (NaN with one device or before the first tick)."""
+        return self._clearance(0)
+
+    def _clearance(self, k: int) -> float:
         r = self._states[k].read()
         return math.nan if r is None else float(r["clearance"])
 
@@ -820,7 +824,7 @@ class LoopFinger:
 
     @property
     def clearance_m(self) -> float:
-        return self.process.clearance_m(self.k)
+        return self.process._clearance(self.k)
 
     def metrics(self, names: Sequence[str]) -> ContactTotals | None:
         return self.process._metrics(self.k, names)

@@ -434,7 +434,7 @@ def scene_meta(scene: Scene, *, views: Sequence[Scene] | None = None, **more) ->
     the scene itself when it has one device) its name, placement, geometry (m), tension limits
     (N) and hardware (SI units), as the device was driven (write it after the device's record
     was adopted: `Effective`); the first device's are also the header's own ``geometry``,
-    ``limits`` and ``hardware``; and ``more``."""
+    ``limits`` and ``hardware``; the clearance the devices keep (m); and ``more``."""
     devices = [_device_meta(view) for view in (views or [scene])]
     first = devices[0]
     return {
@@ -444,6 +444,7 @@ def scene_meta(scene: Scene, *, views: Sequence[Scene] | None = None, **more) ->
         "limits": first["limits"],
         "hardware": first["hardware"],
         "devices": devices,
+        "clearance_m": scene.clearance_m,
         **more,
     }
 

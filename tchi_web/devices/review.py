@@ -52,6 +52,7 @@ EventKind = Literal[
     "trial",
     "answer",
     "unrendered",
+    "too close",
 ]
 EVENT_KINDS: tuple[EventKind, ...] = get_args(EventKind)
 MERGE_S = 0.05
@@ -149,6 +150,10 @@ def find_events(
     ]
     if t_max is not None:
         stretches.append(("saturated", flags["sat"], f"a cable at t_max {t_max:g} N"))
+    clearance = recording.meta.get("clearance_m")
+    if "clearance" in (d.dtype.names or ()) and isinstance(clearance, int | float):
+        close = np.asarray(d["clearance"]) < clearance  # NaN (one device) is never close
+        stretches.append(("too close", close, f"cables closer than {1e3 * clearance:g} mm"))
     for kind, flag, text in stretches:
         for a, b in _runs(flag, t, merge_s):
             extra = ""

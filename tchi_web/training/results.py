@@ -30,6 +30,9 @@ class TrialResult:
         path_m: length of the fingertip's path during the trial, m.
         peak_force_n, mean_force_n: peak and mean rendered force in contact, N.
         touched: site -> time in contact within `TOUCH_RADIUS_M` of it, s.
+        fingers: with several fingers (a scene with several devices), each one's own
+            figures: name -> {"path_m", "peak_force_n", "mean_force_n", "touched"}; the
+            fields above are theirs together. Empty with one finger.
     """
 
     number: int
@@ -43,6 +46,7 @@ class TrialResult:
     peak_force_n: float
     mean_force_n: float
     touched: dict[str, float] = field(default_factory=dict)
+    fingers: dict[str, dict] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, kw_only=True)

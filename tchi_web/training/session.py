@@ -153,7 +153,14 @@ class TrainingSession:
         self.normals = {
             n: np.asarray(s["normal"], dtype=float) for n, s in scene.anatomy.sites.items()
         }
-        self.pipeline = HapticPipeline(scene)
+        several = len(scene.devices) > 1
+        self.fingers = list(scene.device_names) if several else []
+        """The devices' names when the scene has several (each a finger), else []."""
+        self.views = [scene.for_device(n) for n in self.fingers] if several else [scene]
+        """Each finger's scene (`Scene.for_device`): its own proxy on the same tissue."""
+        self.pipelines = [HapticPipeline(view) for view in self.views]
+        """Each finger's pipeline, in the scene's device order."""
+        self.pipeline = self.pipelines[0]
         self.rng = np.random.default_rng(seed)
         self.procedure: Procedure | None
         if kind == "test":
@@ -167,12 +174,29 @@ class TrainingSession:
             self.method, self.procedure = "demo", None
         self.results: list[TrialResult] = []
         self.trial: Trial | None = None
-        self._tracker: ContactMetrics | None = None
+        self._trackers: list[ContactMetrics] = []
         self.store = store
         self.session_id = (
             store.start_session(self.student, kind, self.method) if store is not None else None
         )
-        scene.set_regions([])
+        self._set_regions([])
+
+    def _set_regions(self, regions: list[Region]) -> None:
+        self.scene.set_regions(regions)
+        for view in self.views:
+            if view is not self.scene:
+                view.set_regions(regions)
+
+    def finger_on(self, side: str) -> int:
+        """Which finger palpates ``side`` ("left" or "right") of the spine: the device given
+        that side's sites (`DeviceSlot.side`), else the first for left and the second for
+        right (0 with one finger)."""
+        if not self.fingers:
+            return 0
+        for k, slot in enumerate(self.scene.devices):
+            if slot.side == side:
+                return k
+        return 0 if side == "left" else min(1, len(self.fingers) - 1)
 
     @property
     def finished(self) -> bool:
@@ -198,36 +222,50 @@ class TrainingSession:
             raise ParameterError(f"difference must be in {FLOOR}..{CEILING}, got {difference}")
         centre = tuple(float(c) for c in self.sites[site])
         region = Region(centre=centre, radius=REGION_RADIUS_M, factor=1.0 + difference, name=site)  # type: ignore[arg-type]
-        self.scene.set_regions([region])
+        self._set_regions([region])
         self.trial = Trial(
             number=len(self.results) + 1,
             site=site,
             difference=float(difference),
             started=time.time(),
         )
-        self._tracker = ContactMetrics(
-            np.array(list(self.sites.values())), list(self.sites), TOUCH_RADIUS_M
-        )
+        self._trackers = [
+            ContactMetrics(np.array(list(self.sites.values())), list(self.sites), TOUCH_RADIUS_M)
+            for _ in self.pipelines
+        ]
         return self.trial
 
-    def observe(self, t: float, step: HapticStep) -> None:
-        """Follow the fingertip (one rendered tick at time ``t``, s) during the trial."""
-        if self._tracker is not None:
-            self._tracker.observe(t, step)
+    def observe(self, t: float, step: HapticStep, finger: int = 0) -> None:
+        """Follow a fingertip (one rendered tick at time ``t``, s; ``finger``: the device's
+        number in the scene) during the trial."""
+        if self._trackers:
+            self._trackers[finger].observe(t, step)
 
-    def answer(self, site: str, elapsed_s: float, metrics: ContactTotals | None = None) -> Feedback:
+    def answer(
+        self,
+        site: str,
+        elapsed_s: float,
+        metrics: ContactTotals | list[ContactTotals | None] | None = None,
+    ) -> Feedback:
         """The student names ``site`` after ``elapsed_s`` seconds; stored at once. What the
-        finger did is ``metrics`` when given (the servo loop's, from every tick of the trial),
-        else what `observe` followed."""
-        trial, tracker = self.trial, self._tracker
-        if trial is None or tracker is None:
+        fingers did is ``metrics`` when given (the servo loop's, from every tick of the trial;
+        a list, one per finger, with several), else what `observe` followed. The trial's
+        figures are the fingers' together (paths added, the peak of both, the mean over their
+        contact, the dwell times added); with several fingers each one's are kept too."""
+        trial, trackers = self.trial, self._trackers
+        if trial is None or not trackers:
             raise ParameterError("no trial is running: call next_trial first")
         if site not in self.sites:
             raise ParameterError(f"site must be one of {', '.join(self.sites)}, got {site!r}")
         if not (math.isfinite(elapsed_s) and elapsed_s >= 0):
             raise ParameterError(f"elapsed_s must be >= 0 s, got {elapsed_s}")
         correct = site == trial.site
-        did = metrics if metrics is not None else tracker.totals()
+        given = metrics if isinstance(metrics, list) else [metrics]
+        each = [
+            m if k < len(given) and (m := given[k]) is not None else tracker.totals()
+            for k, tracker in enumerate(trackers)
+        ]
+        did = _together(each)
         result = TrialResult(
             number=trial.number,
             site=trial.site,
@@ -240,13 +278,22 @@ class TrainingSession:
             peak_force_n=did.peak_n,
             mean_force_n=did.mean_force_n,
             touched=did.touched,
+            fingers={
+                name: {
+                    "path_m": m.path_m,
+                    "peak_force_n": m.peak_n,
+                    "mean_force_n": m.mean_force_n,
+                    "touched": m.touched,
+                }
+                for name, m in zip(self.fingers, each, strict=True)
+            },
         )
         self.results.append(result)
         if self.procedure is not None:
             self.procedure.update(trial.difference, correct)
         if self.store is not None and self.session_id is not None:
             self.store.add_trial(self.session_id, result)
-        self.trial, self._tracker = None, None
+        self.trial, self._trackers = None, []
         return Feedback(
             correct=correct,
             answer=site,
@@ -263,8 +310,8 @@ class TrainingSession:
 
     def finish(self) -> SessionResult:
         """End the session (an unanswered trial is dropped) and score it."""
-        self.trial, self._tracker = None, None
-        self.scene.set_regions([])
+        self.trial, self._trackers = None, []
+        self._set_regions([])
         n = len(self.results)
         e = self.estimate() if n >= MIN_SCORED_TRIALS else None
         result = SessionResult(
@@ -281,3 +328,24 @@ class TrainingSession:
         if self.store is not None and self.session_id is not None:
             self.store.finish_session(self.session_id, result)
         return result
+
+
+def _together(each: list[ContactTotals]) -> ContactTotals:
+    """Several fingers' figures as one: paths added, the highest peak, the mean force over
+    all their contact time, the dwell times near each site added."""
+    if len(each) == 1:
+        return each[0]
+    contact = sum(m.contact_s for m in each)
+    touched: dict[str, float] = {}
+    for m in each:
+        for k, v in m.touched.items():
+            touched[k] = round(touched.get(k, 0.0) + v, 4)
+    return ContactTotals(
+        path_m=sum(m.path_m for m in each),
+        peak_n=max(m.peak_n for m in each),
+        mean_force_n=(
+            sum(m.mean_force_n * m.contact_s for m in each) / contact if contact > 0 else 0.0
+        ),
+        contact_s=contact,
+        touched=touched,
+    )

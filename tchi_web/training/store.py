@@ -40,11 +40,17 @@ __all__ = [
     "open_store",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """The schema this code writes; `MIGRATIONS` bring older stores to it."""
-MIGRATIONS: dict[int, Callable[[Connection], None]] = {}
-"""version -> the step that takes a store from version - 1 to it (none yet: version 1 is the
-first)."""
+
+
+def _add_fingers(conn: Connection) -> None:
+    """Version 2: each trial's per-finger figures (JSON, "{}" with one finger)."""
+    conn.execute(sa.text("ALTER TABLE trials ADD COLUMN fingers TEXT NOT NULL DEFAULT '{}'"))
+
+
+MIGRATIONS: dict[int, Callable[[Connection], None]] = {2: _add_fingers}
+"""version -> the step that takes a store from version - 1 to it."""
 
 
 class StoreError(TchiError):
@@ -96,6 +102,7 @@ trials = sa.Table(
     sa.Column("peak_force_n", sa.Float, nullable=False),
     sa.Column("mean_force_n", sa.Float, nullable=False),
     sa.Column("touched", sa.Text, nullable=False),
+    sa.Column("fingers", sa.Text, nullable=False, server_default="{}"),
     sa.Column("started", sa.Float, nullable=False),
     sa.UniqueConstraint("session_id", "number"),
 )
@@ -202,6 +209,7 @@ class Store:
                     peak_force_n=trial.peak_force_n,
                     mean_force_n=trial.mean_force_n,
                     touched=json.dumps(trial.touched, sort_keys=True),
+                    fingers=json.dumps(trial.fingers, sort_keys=True),
                     started=trial.started,
                 )
             )
@@ -359,6 +367,7 @@ def _trial(row) -> TrialResult:
         peak_force_n=row["peak_force_n"],
         mean_force_n=row["mean_force_n"],
         touched=json.loads(row["touched"]),
+        fingers=json.loads(row["fingers"]),
     )
 
 

@@ -11,6 +11,12 @@ Monte-Carlo-free check of what the pipeline gives.
 
 Learning: a student's Weber fraction goes geometrically from ``weber`` to ``final_weber`` over
 ``sessions`` practice sessions (`weber_in_session`).
+
+Two fingers (a scene with two devices, `TrainingSession.fingers`): the student presses both
+sides of a level at once, one finger each, and compares them; with one finger it presses the
+left site, then the right. The palpation then takes half as long (`PALPATION_S`). A successive
+comparison may also carry ``memory_noise``: extra noise on the remembered first press, a
+fraction of σ (0 by default: the same perception either way, an assumption the bench varies).
 """
 
 from __future__ import annotations
@@ -41,6 +47,11 @@ PRESS_STEPS = 12
 HOLD_STEPS = 3
 """Ticks held at full depth before reading the force: the tissue's damping then adds nothing."""
 TICK_S = 0.001
+PALPATION_S = 8.0
+"""The palpation's share of a trial's detection time with one finger (12 presses), s; two
+fingers press the six levels in pairs, in half of it."""
+DECISION_S = 4.0
+"""The decision's share of a trial's time at a Weber fraction of 10%, s (it grows with it)."""
 
 
 def correct_probability(difference, sigma: float):
@@ -91,6 +102,9 @@ class SimulatedStudent:
     press_m: float = 0.008
     seed: int | None = None
     perceive: str = "pipeline"
+    memory_noise: float = 0.0
+    """Extra noise on the first press of a one-finger (successive) comparison, a fraction
+    of σ; two fingers compare at once, without it."""
 
     def __post_init__(self) -> None:
         if self.perceive not in ("pipeline", "ideal"):
@@ -125,11 +139,40 @@ class SimulatedStudent:
         self.clock_s = t + TICK_S
         return force / self.press_m
 
+    def stiffness_pair(self, session: TrainingSession, level: str) -> tuple[float, float]:
+        """Press both sides of ``level`` at once, one finger each, through each finger's own
+        pipeline: (left, right) rendered force / depth, N/m."""
+        sides = ("left", "right")
+        fingers = [session.finger_on(side) for side in sides]
+        skins = [session.sites[f"{level} {side}"] for side in sides]
+        normals = [session.normals[f"{level} {side}"] for side in sides]
+        for f, skin, normal in zip(fingers, skins, normals, strict=True):
+            session.pipelines[f].reset(skin + APPROACH_M * normal)
+        t = self.clock_s
+        forces = [0.0, 0.0]
+        for k in range(PRESS_STEPS + HOLD_STEPS + 1):
+            depth = -APPROACH_M + (APPROACH_M + self.press_m) * min(k / PRESS_STEPS, 1.0)
+            for i, (f, skin, normal) in enumerate(zip(fingers, skins, normals, strict=True)):
+                step = session.pipelines[f].step(t, skin - depth * normal)
+                session.observe(t, step, f)
+                forces[i] = float(np.dot(step.rendered, normal))
+            t += TICK_S
+        self.clock_s = t + TICK_S
+        return forces[0] / self.press_m, forces[1] / self.press_m
+
     def palpate_and_answer(self, session: TrainingSession, weber: float) -> str:
-        """Palpate every site (or perceive them ideally) and name the most different one."""
+        """Palpate every site (or perceive them ideally) and name the most different one:
+        with two fingers both sides of each level at once, with one the left then the right."""
         sigma = noise_for_weber(weber)
         names = list(session.sites)
-        if self.perceive == "pipeline":
+        two = len(session.fingers) >= 2
+        if self.perceive == "pipeline" and two:
+            felt_k: dict[str, float] = {}
+            for level in dict.fromkeys(n.split(" ")[0] for n in names):
+                left, right = self.stiffness_pair(session, level)
+                felt_k[f"{level} left"], felt_k[f"{level} right"] = left, right
+            k = np.array([felt_k[n] for n in names])
+        elif self.perceive == "pipeline":
             k = np.array([self.stiffness(session, n) for n in names])
         else:
             trial = session.trial
@@ -138,6 +181,11 @@ class SimulatedStudent:
         if self.rng.random() < LAPSE:
             return str(self.rng.choice(names))
         felt = np.log(np.maximum(k, 1e-9)) + sigma * self.rng.standard_normal(len(k))
+        if (
+            not two and self.memory_noise > 0
+        ):  # the left press is remembered while the right is felt
+            first = np.array([n.endswith(" left") for n in names])
+            felt[first] += self.memory_noise * sigma * self.rng.standard_normal(int(first.sum()))
         by_level: dict[str, dict[str, float]] = {}
         for n, v in zip(names, felt, strict=True):
             level, side = n.split(" ")
@@ -152,9 +200,14 @@ class SimulatedStudent:
         while not session.finished:
             session.next_trial()
             answer = self.palpate_and_answer(session, w)
-            elapsed = float(8.0 + 4.0 * w / 0.1 * self.rng.uniform(0.7, 1.3))
-            session.answer(answer, elapsed)
+            session.answer(answer, self.trial_time_s(session, w))
         return session.finish()
+
+    def trial_time_s(self, session: TrainingSession, weber: float) -> float:
+        """A trial's detection time, s: the palpation (`PALPATION_S`, half with two fingers)
+        and the decision (`DECISION_S` at 10%, growing with the Weber fraction)."""
+        palpation = PALPATION_S / (2 if len(session.fingers) >= 2 else 1)
+        return float(palpation + DECISION_S * weber / 0.1 * self.rng.uniform(0.7, 1.3))
 
 
 def run_course(
