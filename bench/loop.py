@@ -9,12 +9,17 @@ site), and prints for each: achieved rate, period jitter p50/p99, the share of p
 missed deadlines, link counters and the mean time per stage; for the third, the apply stage's
 cost of the observer (its "record" stage against the second run's).
 
+Then two fingers: the two-thumb scene, one emulator per thumb (each palpating its side of the
+spine), first the left thumb's device alone, then both in one servo group: rate, jitter p99,
+periods over 2 ms, and the two-device tick (both devices' stages and the cables' clearance
+check) against twice the one-device tick.
+
 First it measures the machine's floor: the loop's own wait (same priority, same sleep-then-spin)
 with no work at all, in the same process. Periods over 2 ms there come from the machine (a
 virtual CPU descheduled by its host, interrupts), not from tchi-web; each run's share is also
 printed as a ratio to the floor's.
 
-Run: python bench/loop.py [--seconds 60]
+Run: python bench/loop.py [--seconds 60] [--only two]
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ import numpy as np
 
 from tchi_web.devices.realtime import PeriodTally, realtime_section
 from tchi_web.devices.registry import open_device
-from tchi_web.devices.servo import LoopStats, ServoLoop
+from tchi_web.devices.servo import LoopStats, ServoGroup, ServoLoop
 from tchi_web.haptics.scene import SCENES, TOUCH_RADIUS_M, ContactMetrics, load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,10 +82,9 @@ def versus_floor(share: float, floor: float) -> str:
     return f"{share / floor:.2f}x the machine floor"
 
 
-def run(
-    scene_name: str, script: str, seconds: float, floor: float, *, observe: bool = False
-) -> LoopStats:
-    emulator = subprocess.Popen(
+def emulate(scene_name: str, script: str, *device: str) -> subprocess.Popen:
+    """``tchi-web emulate`` on 127.0.0.1 (``device``: ``--device NAME`` of a scene with several)."""
+    return subprocess.Popen(
         [
             sys.executable,
             "-m",
@@ -92,28 +96,20 @@ def run(
             str(SCENES / scene_name),
             "--script",
             script,
+            *(["--device", device[0]] if device else []),
         ],
         stdout=subprocess.PIPE,
         text=True,
         cwd=ROOT,
     )
-    try:
-        uri = emulator.stdout.readline().strip().removeprefix("listening on ")
-        scene = load_scene(SCENES / scene_name)
-        loop = ServoLoop(open_device(uri, scene), scene)
-        if observe:  # as the app's servo process does: the trial's metrics from every tick
-            sites = scene.anatomy.sites if scene.anatomy is not None else {}
-            points = np.array([s["skin"] for s in sites.values()], dtype=float).reshape(-1, 3)
-            metrics = ContactMetrics(points, list(sites), TOUCH_RADIUS_M)
-            loop.observers.append(lambda tick: metrics.observe(tick.step.t, tick.step))
-        stats = loop.run(seconds)
-    finally:
-        emulator.terminate()
-        emulator.wait(10)
+
+
+def listening(emulator: subprocess.Popen) -> str:
+    return emulator.stdout.readline().strip().removeprefix("listening on ")  # type: ignore[union-attr]
+
+
+def timing(stats: LoopStats, floor: float) -> None:
     periods = max(stats.ticks - 1, 1)
-    stages = ", ".join(f"{k} {v:.1f}" for k, v in stats.stage_us.items())
-    watched = ", the trial metrics observed every tick" if observe else ""
-    print(f"{scene_name} ({script}{watched}), {seconds:g} s at 1 kHz over UDP to {uri}:")
     print(
         f"  rate {stats.rate_hz:.2f} Hz ({100 * (stats.rate_hz / 1000 - 1):+.3f}% of 1 kHz; "
         f"target within 1%), jitter p50 {stats.jitter_p50_ms:.4f} ms, p99 "
@@ -125,6 +121,73 @@ def run(
         f"{versus_floor(stats.over_2ms / periods, floor)}), missed deadlines "
         f"{stats.missed}, stale samples {stats.stale}, link lost {stats.link_lost}"
     )
+
+
+def run_two(seconds: float, floor: float) -> None:
+    """The two-thumb scene: the left thumb's device alone, then both in one `ServoGroup`."""
+    name = "back_two_thumbs.toml"
+    world = load_scene(SCENES / name)
+    names = list(world.device_names)
+    emulators = [emulate(name, "palpate", n) for n in names]
+    try:
+        uris = [listening(e) for e in emulators]
+        view = world.for_device(names[0])
+        alone = ServoLoop(open_device(uris[0], view), view)
+        one = alone.run(seconds)
+        print(f"{name}, {names[0]} alone ({seconds:g} s at 1 kHz over UDP):")
+        timing(one, floor)
+        views = [world.for_device(n) for n in names]
+        loops = [ServoLoop(open_device(u, v), v) for u, v in zip(uris, views, strict=True)]
+        group = ServoGroup(loops, clearance_m=world.clearance_m)
+        group.run(seconds)
+    finally:
+        for e in emulators:
+            e.terminate()
+            e.wait(10)
+    both = group.stats
+    print(f"{name}, {' and '.join(names)} in one loop ({seconds:g} s):")
+    timing(both, floor)
+    for n, loop in zip(names, loops, strict=True):
+        st = loop.stats
+        print(
+            f"  {n}: stale samples {st.stale}, faults {st.faults or 'none'}, recoveries "
+            f"{st.recoveries}, link {st.link}"
+        )
+    inter = group.interference()
+    print(
+        f"  closest approach of the cables {1e3 * (inter['closest_m'] or 0):.1f} mm "
+        f"({inter['too_close_ticks']} ticks under {1e3 * world.clearance_m:g} mm); the check "
+        f"{inter['check_us']:.1f} µs per tick"
+    )
+    tick_one = sum(one.stage_us.values())
+    tick_two = sum(sum(loop.stats.stage_us.values()) for loop in loops) + inter["check_us"]
+    print(
+        f"  the two-device tick {tick_two:.1f} µs against twice the one-device tick "
+        f"{2 * tick_one:.1f} µs: ratio {tick_two / (2 * tick_one):.2f}"
+    )
+
+
+def run(
+    scene_name: str, script: str, seconds: float, floor: float, *, observe: bool = False
+) -> LoopStats:
+    emulator = emulate(scene_name, script)
+    try:
+        uri = listening(emulator)
+        scene = load_scene(SCENES / scene_name)
+        loop = ServoLoop(open_device(uri, scene), scene)
+        if observe:  # as the app's servo process does: the trial's metrics from every tick
+            sites = scene.anatomy.sites if scene.anatomy is not None else {}
+            points = np.array([s["skin"] for s in sites.values()], dtype=float).reshape(-1, 3)
+            metrics = ContactMetrics(points, list(sites), TOUCH_RADIUS_M)
+            loop.observers.append(lambda tick: metrics.observe(tick.step.t, tick.step))
+        stats = loop.run(seconds)
+    finally:
+        emulator.terminate()
+        emulator.wait(10)
+    stages = ", ".join(f"{k} {v:.1f}" for k, v in stats.stage_us.items())
+    watched = ", the trial metrics observed every tick" if observe else ""
+    print(f"{scene_name} ({script}{watched}), {seconds:g} s at 1 kHz over UDP to {uri}:")
+    timing(stats, floor)
     print(f"  link: {stats.link}")
     print(f"  mean time per stage, µs: {stages}")
     return stats
@@ -133,8 +196,12 @@ def run(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="length of each run, s")
+    parser.add_argument("--only", choices=("two",), default=None, help="only the two fingers")
     args = parser.parse_args()
     floor = machine_floor(args.seconds)
+    if args.only == "two":
+        run_two(args.seconds, floor)
+        return
     run("wall.toml", "push", args.seconds, floor)
     plain = run("back.toml", "palpate", args.seconds, floor)
     watched = run("back.toml", "palpate", args.seconds, floor, observe=True)
@@ -145,6 +212,7 @@ def main() -> None:
         f"{sum(plain.stage_us.values()):.1f} µs, ratio "
         f"{sum(watched.stage_us.values()) / sum(plain.stage_us.values()):.2f})"
     )
+    run_two(args.seconds, floor)
 
 
 if __name__ == "__main__":

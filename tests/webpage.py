@@ -86,8 +86,8 @@ def wait_for(predicate, timeout=20.0, what="condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def open_page(browser, url, *, sharp=False, width=1280, height=800):
-    """A page of ``url`` once viser has drawn the fingertip; closed after the test.
+def open_page(browser, url, *, sharp=False, width=1280, height=800, node="/tchi/fingertip"):
+    """A page of ``url`` once viser has drawn ``node`` (the fingertip); closed after the test.
 
     ``sharp``: draw the 3D view at full resolution, for the tests that read its pixels (take
     them with `settled_screenshot`); other pages draw it at `DRAFT_DPR`.
@@ -100,7 +100,8 @@ def open_page(browser, url, *, sharp=False, width=1280, height=800):
     page.add_init_script(_PACED_FRAMES)
     page.goto(url if sharp else f"{url.rstrip('/')}/?fixedDpr={DRAFT_DPR}")
     page.wait_for_function(  # software WebGL on two cores: a busy page can take a while
-        "() => window.__viserMutable && window.__viserMutable.nodeRefFromName['/tchi/fingertip']",
+        "n => window.__viserMutable && window.__viserMutable.nodeRefFromName[n]",
+        arg=node,
         timeout=90000,
     )
     return page

@@ -289,6 +289,14 @@ def _run_group(args: argparse.Namespace, scene, uris: dict[str, str]) -> int:
             ),
         )
     group = ServoGroup(loops, clearance_m=scene.clearance_m, recorder=recorder)
+
+    def announce(group: ServoGroup) -> None:  # said once the loop runs: what is driven
+        for name, loop in zip(uris, loops, strict=True):
+            describe = getattr(loop.device, "describe", None)
+            print(f"device {name}: {describe() if describe else uris[name]}", flush=True)
+        group.after_tick = None
+
+    group.after_tick = announce
     stop_signal(group.halt)
     if hasattr(signal, "SIGXFSZ"):
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)

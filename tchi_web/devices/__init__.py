@@ -49,7 +49,7 @@ from tchi_web.devices.registry import (
 )
 from tchi_web.devices.replay import ReplayDevice
 from tchi_web.devices.review import envelope, export_mcap, find_events
-from tchi_web.devices.servo import LoopStats, ServoLoop
+from tchi_web.devices.servo import LoopStats, ServoGroup, ServoLoop
 from tchi_web.devices.simulated import (
     SCRIPTS,
     FingerPhysics,
@@ -86,6 +86,7 @@ __all__ = [
     "ReplayDevice",
     "Retention",
     "SerialTransport",
+    "ServoGroup",
     "ServoLoop",
     "SimulatedDevice",
     "TickState",

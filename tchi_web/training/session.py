@@ -286,7 +286,9 @@ class TrainingSession:
                     "touched": m.touched,
                 }
                 for name, m in zip(self.fingers, each, strict=True)
-            },
+            }
+            if self.fingers
+            else {},
         )
         self.results.append(result)
         if self.procedure is not None:
