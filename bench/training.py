@@ -9,6 +9,13 @@
    how many staircase trials give QUEST+'s spread at 40 trials.
 3. Dashboard queries (class table, one student's sessions, one session's trials) on an SQLite
    store holding ``--trials`` trials (target: under 100 ms).
+4. One finger against two (the two-thumb scene): a cohort of simulated students practising
+   with the staircase, the trials and the time (s) until its difference first reaches the
+   student's Weber fraction, median over the cohort; with the same perception either way,
+   and with one finger's successive comparison carrying memory noise (0.5 sigma on the first
+   press). Two fingers also run through the pipeline (`--pipeline`), both sides pressed at once.
+
+    python bench/training.py [--only fingers] [--students 40] [--pipeline]
 """
 
 from __future__ import annotations
@@ -101,6 +108,60 @@ def compare(runs: int) -> None:
     )
 
 
+REACH = 1.0
+"""Section 4's threshold: the staircase's difference reaching this times the student's Weber
+fraction (the staircase's target, its 70.7% point)."""
+
+
+def to_threshold(scene, student: SimulatedStudent, weber: float, seed: int) -> tuple[int, float]:
+    """Trials and time (s) until the staircase's difference first reaches `REACH` x ``weber``."""
+    session = TrainingSession(scene, student="bench", kind="practice", seed=seed, max_trials=120)
+    target, n, spent = REACH * weber, 0, 0.0
+    while not session.finished and session.procedure.next_difference > target:  # type: ignore[union-attr]
+        session.next_trial()
+        answer = student.palpate_and_answer(session, weber)
+        elapsed = student.trial_time_s(session, weber)
+        session.answer(answer, elapsed)
+        n, spent = n + 1, spent + elapsed
+    return n, spent
+
+
+def fingers(students: int, pipeline: bool) -> None:
+    """One finger against two: trials and time to the same threshold (section 4)."""
+    one, two = load_scene("back.toml"), load_scene("back_two_thumbs.toml")
+    weber = 0.15
+    rows = [
+        ("one finger", one, 0.0, "ideal"),
+        ("two fingers", two, 0.0, "ideal"),
+        ("one finger, memory noise 0.5 sigma", one, 0.5, "ideal"),
+        ("two fingers (memory noise cannot apply)", two, 0.5, "ideal"),
+    ]
+    if pipeline:
+        rows += [
+            ("one finger, through the pipeline", one, 0.0, "pipeline"),
+            ("two fingers, through the pipeline", two, 0.0, "pipeline"),
+        ]
+    print(
+        f"one finger against two: {students} simulated students (Weber {weber:.0%}), the "
+        f"staircase until its difference reaches {REACH * weber:.1%}"
+    )
+    base = None
+    for label, scene, memory, perceive in rows:
+        results = []
+        for k in range(students):
+            student = SimulatedStudent(weber, seed=k, perceive=perceive, memory_noise=memory)
+            results.append(to_threshold(scene, student, weber, seed=100 + k))
+        n = statistics.median(r[0] for r in results)
+        t = statistics.median(r[1] for r in results)
+        if base is None:
+            base = (n, t)
+        print(
+            f"  {label}: {n:.0f} trials, {t / 60:.1f} min (median); "
+            f"{n / base[0]:.2f}x the trials, {t / base[1]:.2f}x the time of one finger",
+            flush=True,
+        )
+
+
 def dashboard(n_trials: int) -> None:
     folder = tempfile.mkdtemp(prefix="tchi-bench-")
     store = open_store(f"sqlite:///{folder}/training.db")
@@ -168,7 +229,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=40, help="observer runs per cell")
     parser.add_argument("--trials", type=int, default=100_000, help="trials in the store")
+    parser.add_argument("--students", type=int, default=40, help="cohort for one vs two fingers")
+    parser.add_argument("--pipeline", action="store_true", help="fingers through the pipeline too")
+    parser.add_argument("--only", choices=("fingers",), default=None)
     args = parser.parse_args()
+    if args.only == "fingers":
+        fingers(args.students, args.pipeline)
+        return
     scene = load_scene("back.toml")
     real = trials_per_minute(scene, "pipeline", 200)
     ideal = trials_per_minute(scene, "ideal", 2000)
@@ -178,6 +245,7 @@ def main() -> None:
     )
     dashboard(args.trials)
     compare(args.runs)
+    fingers(args.students, args.pipeline)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from processes import finish, last_json, tchi
 from tchi_web.core import (
     Geometry,
     Placement,
+    clearance_floats,
     clearances,
     closest_approach,
     feasible_forces,
@@ -93,6 +94,23 @@ def test_the_closest_approach_of_two_devices_by_hand():
     assert approach.distance_m <= d
     many = clearances(a.base_points(g), [tip_a, tip_a], b.base_points(g), [tip_b, tip_a + 1])
     assert many[0] == pytest.approx(approach.distance_m)
+
+
+def test_the_servo_tick_s_clearance_is_the_vectorised_one():
+    rng = np.random.default_rng(5)
+    g = Geometry(1.2, 1.2)
+    ba = Placement((-0.1, 0, -0.1)).base_points(g)
+    bb = Placement((0.1, 0, 0.1), math.radians(20)).base_points(g)
+    ta = rng.uniform([-0.6, 0.2, -0.6], [-0.1, 0.3, -0.1], (300, 3))
+    tb = rng.uniform([-0.6, 0.2, -0.6], [-0.1, 0.3, -0.1], (300, 3))
+    every = clearances(ba, ta, bb, tb)
+    bases_a, bases_b = [tuple(b) for b in ba.tolist()], [tuple(b) for b in bb.tolist()]
+    for k in range(300):
+        d, part_a, part_b = clearance_floats(bases_a, tuple(ta[k]), bases_b, tuple(tb[k]))
+        assert d == pytest.approx(every[k], abs=1e-12)
+        whole = closest_approach(ba, ta[k], bb, tb[k])
+        named = tuple(f"cable {p}" if p else "fingertip" for p in (part_a, part_b))
+        assert whole.distance_m == pytest.approx(d, abs=1e-12) and whole.between == named
 
 
 def test_a_placement_keeps_feasibility_and_round_trips():

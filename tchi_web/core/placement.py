@@ -27,6 +27,7 @@ __all__ = [
     "THIMBLE_RADIUS_M",
     "Approach",
     "Placement",
+    "clearance_floats",
     "clearances",
     "closest_approach",
     "segment_distances",
@@ -214,3 +215,54 @@ def clearances(
     a_on_b = segment_distances(bases_a[None], pa, pb, pb).min(axis=1) - fingertip_radius_m
     b_on_a = segment_distances(bases_b[None], pb, pa, pa).min(axis=1) - fingertip_radius_m
     return np.minimum(cables, np.minimum(a_on_b, b_on_a))
+
+
+def _segment_distance(p0, p1, q0, q1) -> float:
+    """`segment_distances` for one pair, on floats (the servo tick's few: numpy's calls cost
+    more than the arithmetic)."""
+    d1 = (p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2])
+    d2 = (q1[0] - q0[0], q1[1] - q0[1], q1[2] - q0[2])
+    r = (p0[0] - q0[0], p0[1] - q0[1], p0[2] - q0[2])
+    a = d1[0] * d1[0] + d1[1] * d1[1] + d1[2] * d1[2]
+    e = d2[0] * d2[0] + d2[1] * d2[1] + d2[2] * d2[2]
+    b = d1[0] * d2[0] + d1[1] * d2[1] + d1[2] * d2[2]
+    c = d1[0] * r[0] + d1[1] * r[1] + d1[2] * r[2]
+    f = d2[0] * r[0] + d2[1] * r[1] + d2[2] * r[2]
+    tiny = 1e-18
+    denom = a * e - b * b
+    s = (b * f - c * e) / denom if denom > tiny * max(a * e, tiny) else 0.0
+    s = min(max(s, 0.0), 1.0)
+    t = (b * s + f) / e if e > tiny else 0.0
+    if t < 0.0:
+        t, s = 0.0, (min(max(-c / a, 0.0), 1.0) if a > tiny else 0.0)
+    elif t > 1.0:
+        t, s = 1.0, (min(max((b - c) / a, 0.0), 1.0) if a > tiny else 0.0)
+    gx = r[0] + s * d1[0] - t * d2[0]
+    gy = r[1] + s * d1[1] - t * d2[1]
+    gz = r[2] + s * d1[2] - t * d2[2]
+    return math.sqrt(gx * gx + gy * gy + gz * gz)
+
+
+def clearance_floats(
+    bases_a, tip_a, bases_b, tip_b, fingertip_radius_m: float = THIMBLE_RADIUS_M
+) -> tuple[float, int, int]:
+    """`closest_approach` on floats, for the servo tick: (distance m, what on A, what on B),
+    a part being a cable's number 1-3 or 0 for the fingertip.
+
+    Args:
+        bases_a, bases_b: three base points each (3 floats, world, m); tip_a, tip_b: 3 floats.
+    """
+    best, part_a, part_b = math.inf, 0, 0
+    for i, ba in enumerate(bases_a):
+        for j, bb in enumerate(bases_b):
+            d = _segment_distance(ba, tip_a, bb, tip_b)
+            if d < best:
+                best, part_a, part_b = d, i + 1, j + 1
+        d = _segment_distance(ba, tip_a, tip_b, tip_b) - fingertip_radius_m
+        if d < best:
+            best, part_a, part_b = d, i + 1, 0
+    for j, bb in enumerate(bases_b):
+        d = _segment_distance(bb, tip_b, tip_a, tip_a) - fingertip_radius_m
+        if d < best:
+            best, part_a, part_b = d, 0, j + 1
+    return best, part_a, part_b

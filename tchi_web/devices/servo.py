@@ -44,7 +44,7 @@ from tchi_web.core import (
     UnreachableError,
     Vec3,
     VecLike,
-    closest_approach,
+    clearance_floats,
     forward_kinematics,
 )
 from tchi_web.devices.device import DeviceSample, HapticDevice
@@ -678,6 +678,7 @@ class ServoGroup:
         """What was closest when the clearance was broken last: device and part, twice."""
         self.interference_us = 0.0
         self._interference_s = 0.0
+        self._base_cache: dict[int, tuple] = {}
 
     @property
     def stats(self) -> LoopStats:
@@ -722,36 +723,45 @@ class ServoGroup:
         self.interference_us = 1e6 * self._interference_s / ticks
         return [loop.stats for loop in self.loops]
 
+    def _bases(self, k: int) -> tuple:
+        """Device ``k``'s base points in the world (floats, m), kept until its base changes."""
+        scene = self.loops[k].scene
+        key = (scene.geometry, scene.placement)
+        cached = self._base_cache.get(k)
+        if cached is None or cached[0] != key:
+            points = scene.placement.base_points(scene.geometry)
+            cached = (key, tuple(tuple(float(c) for c in b) for b in points))
+            self._base_cache[k] = cached
+        return cached[1]
+
     def interfere(self, t: float) -> None:
-        """This tick's clearance between every pair of devices (world frame), m."""
+        """This tick's clearance between every pair of devices (world frame), m
+        (`clearance_floats`)."""
         a = time.perf_counter()
         states = [loop.state for loop in self.loops]
         clearance = [math.inf] * len(self.loops)
-        worst: tuple[float, tuple[str, ...]] = (math.inf, ())
+        worst, parts = math.inf, (0, 0, 0, 0)
         for i in range(len(self.loops)):
             for j in range(i + 1, len(self.loops)):
                 si, sj = states[i], states[j]
                 if si is None or sj is None:
                     continue
-                li, lj = self.loops[i].scene, self.loops[j].scene
-                approach = closest_approach(
-                    li.placement.base_points(li.geometry),
+                d, part_i, part_j = clearance_floats(
+                    self._bases(i),
                     si.step.position,
-                    lj.placement.base_points(lj.geometry),
+                    self._bases(j),
                     sj.step.position,
-                    fingertip_radius_m=self.fingertip_radius_m,
+                    self.fingertip_radius_m,
                 )
-                d = approach.distance_m
                 clearance[i], clearance[j] = min(clearance[i], d), min(clearance[j], d)
-                if d < worst[0]:
-                    part_i, part_j = approach.between
-                    worst = (d, (self.names[i], part_i, self.names[j], part_j))
+                if d < worst:
+                    worst, parts = d, (i, part_i, j, part_j)
         self.clearance = clearance
-        d = worst[0]
-        self.closest_m = min(self.closest_m, d)
-        if d < self.clearance_m:
+        self.closest_m = min(self.closest_m, worst)
+        if worst < self.clearance_m:
             self.too_close_ticks += 1
-            self.between = worst[1]
+            i, part_i, j, part_j = parts
+            self.between = (self.names[i], _part(part_i), self.names[j], _part(part_j))
             spans = self.too_close_s
             if spans and t - spans[-1][1] < 2.5 * self.period:
                 spans[-1] = (spans[-1][0], t)
@@ -782,6 +792,10 @@ class ServoGroup:
             "between": list(self.between),
             "check_us": round(self.interference_us, 2),
         }
+
+
+def _part(k: int) -> str:
+    return f"cable {k}" if k else "fingertip"
 
 
 def run_fixed_rate(
