@@ -109,6 +109,8 @@ for k in range(int(sys.argv[4])):
         session.next_trial()
         feedback = session.answer(student.palpate_and_answer(session, 0.2), 1.0)
         print(len(session.results), flush=True)
+        if len(session.results) == int(sys.argv[6]):
+            sys.stdin.readline()  # held here until the parent kills it (or lets it go on)
     session.finish()
 print("done", flush=True)
 """
@@ -116,8 +118,9 @@ print("done", flush=True)
 
 def test_a_session_killed_mid_way_keeps_every_answered_trial(url):
     proc = subprocess.Popen(
-        [sys.executable, "-c", CHILD, url, "killed", "1", "1", "x"],
+        [sys.executable, "-c", CHILD, url, "killed", "1", "1", "x", "7"],
         cwd=ROOT,
+        stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
     )
@@ -139,7 +142,7 @@ def test_concurrent_stations_lose_nothing(url):
     open_store(url).close()  # create the schema first, as the first station does
     procs = [
         subprocess.Popen(
-            [sys.executable, "-c", CHILD, url, f"station-{k}", str(k), "4", f"own-{k}"],
+            [sys.executable, "-c", CHILD, url, f"station-{k}", str(k), "4", f"own-{k}", "0"],
             cwd=ROOT,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,

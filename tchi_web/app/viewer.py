@@ -295,8 +295,9 @@ def _finger_scene(world: Scene, entry: dict) -> Scene:
     scene = copy.copy(world)
     placement = entry.get("placement") or {}
     try:
+        o = [float(c) for c in placement.get("origin_m", (0.0, 0.0, 0.0))]
         scene.placement = Placement(
-            origin_m=tuple(float(c) for c in placement.get("origin_m", (0.0, 0.0, 0.0))),
+            origin_m=(o[0], o[1], o[2]),
             yaw_rad=math.radians(float(placement.get("yaw_deg", 0.0))),
         )
         g, lim = entry.get("geometry") or {}, entry.get("limits") or {}

@@ -407,7 +407,7 @@ class Recording:
         names = {c: self.meta[key] for c, key in _CODED.items()}
         names["device"] = [d.get("name", "") for d in self.devices]
         rows = self.data[self.rows_between(t_from, t_to)]
-        header = [c for c in CSV_COLUMNS if c in rows.dtype.names]  # version 1: no device
+        header = [c for c in CSV_COLUMNS if c in (rows.dtype.names or ())]  # version 1: no device
         with open(path, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(header)

@@ -135,12 +135,12 @@ def palpation_trajectory(
             n /= np.linalg.norm(n)
             line.append(on_skin(p, n) - 0.003 * n)
     line = np.array(line)
-    sweep = np.concatenate([ramp(line[i], line[i + 1], 0.0125) for i in range(len(line) - 1)])
+    midline = np.concatenate([ramp(line[i], line[i + 1], 0.0125) for i in range(len(line) - 1)])
     start = np.asarray(marks[0]["skin"]) + 0.02 * np.asarray(marks[0]["normal"])
     end = np.asarray(marks[-1]["skin"]) + 0.02 * np.asarray(marks[-1]["normal"])
     up = np.asarray(marks[-1]["normal"]) + np.asarray(anatomy.sites[names[0]]["normal"])
     over = 0.5 * (end + first) + 0.08 * up / np.linalg.norm(up)  # clear of the back
-    parts += [travel(parts[-1][-1], start), ramp(start, line[0], 0.3), sweep]
-    parts += [ramp(sweep[-1], end, 0.2), travel(end, over), travel(over, first), first[None, :]]
+    parts += [travel(parts[-1][-1], start), ramp(start, line[0], 0.3), midline]
+    parts += [ramp(midline[-1], end, 0.2), travel(end, over), travel(over, first), first[None, :]]
     positions = np.concatenate(parts)
     return np.arange(len(positions)) * dt, positions
