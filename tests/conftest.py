@@ -70,6 +70,33 @@ def cli():
     return run
 
 
+@pytest.fixture
+def cli_here():
+    """``cli_here("inspect", "--json", ...)``: `tchi_web.cli.main` in this process (no
+    interpreter to start: a usage error costs milliseconds, not a second), its stdout and
+    stderr captured, a `Run`. SIGINT and SIGTERM (which a long-running command takes) are
+    given back afterwards."""
+    import contextlib
+    import io
+    import signal
+
+    from tchi_web.cli import common, main
+
+    def run(*args: str) -> Run:
+        handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        out, err = io.StringIO(), io.StringIO()
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                rc = main(list(args))
+        finally:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
+            common._INSTALLED.clear()
+        return Run(subprocess.CompletedProcess(args, rc, out.getvalue(), err.getvalue()))
+
+    return run
+
+
 @pytest.fixture(scope="session")
 def browser():
     """One headless Debian chromium for the whole run."""

@@ -49,7 +49,9 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", list(CASES))
-def test_a_usage_error_is_one_line_and_leaves_nothing_behind(case, cli, tmp_path):
+def test_a_usage_error_is_one_line_and_leaves_nothing_behind(case, cli, cli_here, tmp_path):
+    """Each command as `tchi_web.cli.main` runs it, in this process (`cli_here`); the one
+    recording the export case reads is made by a real ``tchi-web run``."""
     named, command = CASES[case]
     if case.startswith("export"):
         (tmp_path / "in").mkdir()
@@ -57,7 +59,7 @@ def test_a_usage_error_is_one_line_and_leaves_nothing_behind(case, cli, tmp_path
         made = cli("run", "--scene", WALL, "--duration", "0.2", "--out", short)
         assert made.rc == 0, made.err
     before = sorted(tmp_path.rglob("*"))
-    run = cli(*(a.format(tmp=tmp_path) for a in command))
+    run = cli_here(*(a.format(tmp=tmp_path) for a in command))
     assert run.rc == 2, (run.rc, run.err)
     (line,) = run.err.strip().splitlines()
     assert named in line

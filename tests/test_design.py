@@ -265,11 +265,14 @@ def test_tchi_web_design_prints_the_table_and_writes_the_report(cli, tmp_path):
         (["--generations", "0"], "--generations"),
     ],
 )
-def test_tchi_web_design_usage_errors(cli, tmp_path, args, named):
-    run = cli("design", *args)
-    assert run.rc == 2
-    (line,) = run.err.strip().splitlines()
-    assert named in line
+def test_tchi_web_design_usage_errors(capsys, args, named):
+    """In this process (`tchi_web.cli.main`, as the command runs it): one line, exit 2."""
+    from tchi_web.cli import main
+
+    assert main(["design", *args]) == 2
+    captured = capsys.readouterr()
+    (line,) = captured.err.strip().splitlines()
+    assert named in line and captured.out == ""
 
 
 def test_the_stable_stiffness_predicts_the_servo_loop_s_own_boundary():

@@ -16,7 +16,7 @@ EXPECT = {  # a line each example must print
     "02_custom_scene_with_a_mesh.py": r"in contact: True, depth 10\.0 mm",
     "03_plot_figure_7.py": r"3000 ticks -> .*fig7\.png; lowest tension 0\.2[2-9]\d N",
     "04_drive_the_emulator_over_udp.py": r"2000 ticks at .* Hz.*\n.*'lost': 0.*lost: False",
-    "05_read_a_recording.py": r"3000 rows of 27 columns.*\n.*s, [1-9]\d?% in contact",
+    "05_read_a_recording.py": r"3000 rows of 29 columns.*\n.*s, [1-9]\d?% in contact",
     "06_review_a_session.py": r"tensions decimated to 400 points per cable; range (\S+)\.\."
     r"(\S+) N, as in all 12000 rows: \1\.\.\2 N",
     "07_judge_a_design.py": r"base 0\.8 x 0\.9 m: the push renders at 54\.6% of the skin.*\n"

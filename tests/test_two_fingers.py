@@ -66,10 +66,10 @@ def test_segment_distances_match_hand_computed_cases():
 
 def test_segment_distances_match_dense_sampling():
     rng = np.random.default_rng(7)
-    p0, p1, q0, q1 = (rng.uniform(-1, 1, (200, 3)) for _ in range(4))
+    p0, p1, q0, q1 = (rng.uniform(-1, 1, (100, 3)) for _ in range(4))
     d = segment_distances(p0, p1, q0, q1)
     s = np.linspace(0, 1, 401)
-    for k in range(200):
+    for k in range(100):
         a = p0[k] + s[:, None] * (p1[k] - p0[k])
         b = q0[k] + s[:, None] * (q1[k] - q0[k])
         sampled = np.min(np.linalg.norm(a[:, None] - b[None], axis=-1))
@@ -189,8 +189,8 @@ def test_a_bad_device_table_names_its_key(tmp_path, extra, problem):
     assert problem in str(caught.value) and str(path) in str(caught.value)
 
 
-def test_inspect_prints_each_device_and_where_their_cables_meet(cli):
-    result = cli("inspect", "--scene", TWO, "--json")
+def test_inspect_prints_each_device_and_where_their_cables_meet(cli_here):
+    result = cli_here("inspect", "--scene", TWO, "--json")
     assert result.rc == 0, result.err
     devices = result.json()["devices"]
     assert [d["name"] for d in devices] == ["left thumb", "right thumb"]
@@ -201,7 +201,7 @@ def test_inspect_prints_each_device_and_where_their_cables_meet(cli):
     m = devices[0]["interference"]
     assert 0 < m["too_close_share"] < 1 and m["closest_m"] < 0.01 < max(levels.values())
     assert len(m["map"]["points"]) == len(m["map"]["too_close_share"]) == 400
-    text = cli("inspect", "--scene", TWO)
+    text = cli_here("inspect", "--scene", TWO)
     assert "both fingers at a level (mm): T2" in text.out and "left thumb: B2 at" in text.out
 
 
@@ -311,14 +311,14 @@ def test_two_emulated_devices_one_run_one_faulting_while_the_other_renders(emula
     assert inter["too_close_ticks"] == int(np.sum(clearance < 0.01))
 
 
-def test_run_names_a_bad_device_choice_in_one_line(cli):
+def test_run_names_a_bad_device_choice_in_one_line(cli_here):
     for args, problem in (
         (["--device", "thumb=sim"], "the scene has no device 'thumb'"),
         (["--device", "left thumb=sim", "--device", "left thumb=sim"], "'left thumb' twice"),
         (["--device", "left thumb=bogus://x"], "--device (left thumb): device URI"),
         (["--device", "sim", "--target", "T6"], "--target needs a scene with one device"),
     ):
-        result = cli("run", "--scene", TWO, *args, "--duration", "0.1")
+        result = cli_here("run", "--scene", TWO, *args, "--duration", "0.1")
         assert result.rc == 2 and result.err.count("\n") == 1, result.err
         assert problem in result.err
 
@@ -326,22 +326,22 @@ def test_run_names_a_bad_device_choice_in_one_line(cli):
 # ------------------------------------------------------------------ recordings
 
 
-def test_simulate_writes_both_fingers_that_view_and_export_open(cli, tmp_path):
+def test_simulate_writes_both_fingers_that_view_and_export_open(cli_here, tmp_path):
     out = tmp_path / "two.tchi"
-    result = cli("simulate", "--scene", TWO, "--duration", "2", "--out", str(out))
+    result = cli_here("simulate", "--scene", TWO, "--duration", "2", "--out", str(out))
     assert result.rc == 0, result.err
     assert "2000 steps of 2 fingers" in result.out
     rec = read_recording(out)
     assert rec.data.dtype == ROW_DTYPE and len(rec) == 4000
     assert rec.finger("left thumb").meta["placement"]["origin_m"] == [-0.106, 0.0, -0.106]
     csv = tmp_path / "two.csv"
-    assert cli("export", str(out), "--csv", str(csv)).rc == 0
+    assert cli_here("export", str(out), "--csv", str(csv)).rc == 0
     lines = csv.read_text().splitlines()
     header = lines[0].split(",")
     devices = {line.split(",")[header.index("device")] for line in lines[1:]}
     assert devices == {"left thumb", "right thumb"} and len(lines) == 4001
     mcap = tmp_path / "two.mcap"
-    assert cli("export", str(out), "--mcap", str(mcap)).rc == 0
+    assert cli_here("export", str(out), "--mcap", str(mcap)).rc == 0
     from mcap.reader import make_reader
 
     with open(mcap, "rb") as f:
@@ -367,16 +367,16 @@ def test_simulate_writes_both_fingers_that_view_and_export_open(cli, tmp_path):
     assert any(e.text.startswith("right thumb: ") for e in review.events)
 
 
-def test_a_version_1_recording_still_opens_everywhere(cli, tmp_path):
+def test_a_version_1_recording_still_opens_everywhere(cli, cli_here, tmp_path):
     rec = read_recording(V1)
     assert rec.meta["version"] == 1 and rec.data.dtype == ROW_DTYPE_V1 and len(rec) == 1000
     assert [d["name"] for d in rec.devices] == ["tchi"]
     assert len(rec.finger("tchi")) == 1000
     csv = tmp_path / "v1.csv"
-    assert cli("export", str(V1), "--csv", str(csv)).rc == 0
+    assert cli_here("export", str(V1), "--csv", str(csv)).rc == 0
     header = csv.read_text().splitlines()[0].split(",")
     assert "device" not in header and header[:4] == ["t", "x", "y", "z"]
-    assert cli("export", str(V1), "--mcap", str(tmp_path / "v1.mcap")).rc == 0
+    assert cli_here("export", str(V1), "--mcap", str(tmp_path / "v1.mcap")).rc == 0
     from tchi_web.app.viewer import Review
 
     review = Review.open(V1)

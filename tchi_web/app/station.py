@@ -3,10 +3,14 @@
 A station is one device at one place: the scene's settings as they stand (base, limits,
 hardware, strategy), the force panel's settings, the guided tour, the simulated hand, the
 instructors, the recording under way, and the servo loop, whose published state (`state`,
-`stats`) it mirrors for everyone else. Panels, the trainer and the session viewer read it and
-change it only through its methods; each change sends the settings to the servo process and
-tells the station's listeners (`subscribe`) what changed, so that the viser side
-(`tchi_web.app.server`) redraws the 3D scene and puts every browser's widgets in step.
+`stats`) it mirrors for everyone else. On a scene with several devices (two thumbs) the first
+device's station is the lead: it owns the servo process (one `ServoGroup` of every device),
+the roles and the recording, and lists a station per device in `Station.fingers`; each of
+those holds its own device's settings, hand, display and history. Panels, the trainer and
+the session viewer read it and change it only through its methods; each change sends the
+settings to the servo process and tells the station's listeners (`subscribe`) what changed, so
+that the viser side (`tchi_web.app.server`) redraws the 3D scene and puts every browser's
+widgets in step.
 
 It is usable without a browser or a viser server: a test or a notebook can build one, start
 its loop, change its settings and read what it would show (`compute_display`).

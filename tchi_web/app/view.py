@@ -196,6 +196,8 @@ def camera_pose(
     g = scene.geometry
     base = g.base_points
     head = _unit(base[0] - base[2])  # the back's spine runs parallel to B1B3, head towards B1
+    if len(scene.devices) > 1:  # every device's base, where it sits in the world
+        base = np.vstack([d.placement.base_points(d.geometry) for d in scene.devices])
     size = dict(width_px=width_px, height_px=height_px)
     if view == "Student" and scene.anatomy is not None:
         torso = scene.anatomy.torso.mesh.vertices

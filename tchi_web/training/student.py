@@ -76,11 +76,30 @@ def noise_for_weber(weber: float) -> float:
     if not 0.005 <= weber <= 2.0:
         raise ParameterError(f"weber must be in 0.005..2, got {weber}")
     target = (CRITERION - LAPSE / 12) / (1 - LAPSE)
-    low, high = 1e-4, 5.0  # P(correct) falls as σ grows: bisect to 1e-10 (36 halvings)
-    while high - low > 1e-10:
-        mid = 0.5 * (low + high)
-        low, high = (mid, high) if correct_probability(weber, mid) > target else (low, mid)
-    return 0.5 * (low + high)
+    # P(correct) falls as σ grows: regula falsi with the Illinois step on [1e-4, 5] to 1e-10
+    # (a dozen evaluations, where bisection takes 36)
+    a, b = 1e-4, 5.0
+    fa, fb = correct_probability(weber, a) - target, correct_probability(weber, b) - target
+    side = 0
+    while b - a > 1e-10:
+        c = b - fb * (b - a) / (fb - fa)
+        c = min(max(c, a + 1e-12), b - 1e-12)
+        fc = correct_probability(weber, c) - target
+        if fc == 0.0:
+            return c
+        if (fc > 0) == (fa > 0):
+            a, fa = c, fc
+            if side == -1:
+                fb *= 0.5
+            side = -1
+        else:
+            b, fb = c, fc
+            if side == 1:
+                fa *= 0.5
+            side = 1
+        if abs(fc) < 1e-13:
+            return c
+    return 0.5 * (a + b)
 
 
 @dataclass
