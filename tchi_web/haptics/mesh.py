@@ -408,6 +408,18 @@ class MeshIndex:
         v = f[8] * q[0] + f[9] * q[1] + f[10] * q[2] - f[11]
         return u >= -1e-9 and v >= -1e-9 and u + v <= 1.0 + 1e-9
 
+    def shading_lists(self, crease_angle_deg: float) -> tuple[list, list]:
+        """`corner_normals` and `creases` as nested lists (the proxy's per-tick lookups on
+        floats), computed once per angle and shared (read-only) by every renderer of this
+        index."""
+        cache = self.__dict__.setdefault("_shading_lists", {})
+        if crease_angle_deg not in cache:
+            cache[crease_angle_deg] = (
+                self.corner_normals(crease_angle_deg).tolist(),
+                self.creases(crease_angle_deg).tolist(),
+            )
+        return cache[crease_angle_deg]
+
     def corner_normals(self, crease_angle_deg: float) -> np.ndarray:
         """Force-shading normals split at creases: (F, 3, 3), one unit normal per face corner.
 

@@ -14,6 +14,7 @@ bundled types are ``back``, ``mesh``, ``plane`` and ``corner``; a new one is one
 
 from __future__ import annotations
 
+import functools
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
@@ -320,6 +321,14 @@ class _MeshBacked(SceneObject):
         return self.renderer.index
 
 
+@functools.cache
+def bundled_back() -> tuple[Anatomy, MeshIndex]:
+    """The bundled anatomy and its skin's `MeshIndex`, built once per process (both read-only:
+    every scene with the back, and every finger of one, shares them)."""
+    anatomy = load_back(ASSETS)
+    return anatomy, MeshIndex(anatomy.skin.vertices, anatomy.skin.faces)
+
+
 @register_object
 class BackObject(_MeshBacked):
     """The bundled back (skin with layered tissue) and its spine (``type = "back"``)."""
@@ -335,8 +344,7 @@ class BackObject(_MeshBacked):
     @classmethod
     def parse(cls, table: SceneTable, name: str, ctx: LoadContext) -> BackObject:
         material = _material(table, ctx)
-        anatomy = load_back(ASSETS)
-        index = MeshIndex(anatomy.skin.vertices, anatomy.skin.faces)
+        anatomy, index = bundled_back()
         renderer = ProxyMesh(
             name,
             index,

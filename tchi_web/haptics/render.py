@@ -341,12 +341,10 @@ class ProxyMesh:
         self.friction = friction
         self.shading = shading
         self.crease_angle_deg = float(crease_angle_deg)
-        self._corner_normals: list[list[list[float]]] = (
-            index.corner_normals(self.crease_angle_deg).tolist() if shading else []
-        )
-        self._creased: list[list[bool]] = (
-            index.creases(self.crease_angle_deg).tolist() if shading else []
-        )
+        self._corner_normals: list[list[list[float]]] = []
+        self._creased: list[list[bool]] = []
+        if shading:
+            self._corner_normals, self._creased = index.shading_lists(self.crease_angle_deg)
         self.max_force = float(max_force)
         self.tissue = tissue
         self.bone_depth = None if bone_depth is None else np.asarray(bone_depth, float).tolist()
