@@ -411,6 +411,21 @@ def test_a_two_finger_training_session_keeps_each_finger_s_figures(two, tmp_path
     assert student.trial_time_s(session, 0.1) < student.trial_time_s(one, 0.1)
 
 
+def test_train_simulates_a_two_finger_course_into_the_store(cli_here, tmp_path):
+    url = f"sqlite:///{tmp_path / 'store.db'}"
+    run = cli_here("train", "--scene", TWO, "--simulate-student", "weber=0.2,seed=3,name=two",
+                   "--sessions", "1", "--store", url, "--json")  # fmt: skip
+    assert run.rc == 0, run.err
+    sessions = json.loads(run.out.strip().splitlines()[-1])["sessions"]
+    assert [s["kind"] for s in sessions] == ["test", "practice", "test"]
+    store = open_store(url)
+    trials = store.trials_of(sessions[1]["session_id"])
+    assert trials and all(set(t.fingers) == {"left thumb", "right thumb"} for t in trials)
+    assert all(t.fingers["left thumb"]["path_m"] > 0 for t in trials)
+    bad = cli_here("serve", "--scene", TWO, "--device", "thumb=sim", "--port", "1")
+    assert bad.rc == 2 and "the scene has no device 'thumb'" in bad.err
+
+
 def test_a_version_1_store_gains_the_fingers_column(tmp_path):
     import sqlalchemy as sa
 
@@ -507,3 +522,37 @@ def test_the_app_draws_and_drives_both_devices(browser, make_app):
     )
     assert node_position(page, "/tchi/left_thumb/base/B1")[0] == pytest.approx(-0.106 - 1.2)
     page.close()
+
+
+def test_the_viewer_draws_every_fingertip_trail_and_plot(browser, cli_here, tmp_path):
+    from webpage import TOKEN, free_port, node_position, open_page, wait_for
+
+    from tchi_web.app.viewer import RecordingViewer
+
+    out = tmp_path / "two.tchi"
+    assert cli_here("simulate", "--scene", TWO, "--duration", "3", "--out", str(out)).rc == 0
+    rec = read_recording(out)
+    viewer = RecordingViewer(
+        [out], recordings=tmp_path, port=free_port(), instructor_token=TOKEN, lighting="plain"
+    )
+    try:
+        page = open_page(browser, viewer.url, node="/tchi/right_thumb/fingertip")
+        wait_for(lambda: viewer.players, what="the browser's player")
+        player = next(iter(viewer.players.values()))
+        player.seek(2.0)
+        for k, name in enumerate(("left_thumb", "right_thumb")):
+            rows = rec.finger(k).data
+            expected = [float(rows[c][2000]) for c in "xyz"]
+            wait_for(
+                lambda n=name, e=expected: np.allclose(
+                    node_position(page, f"/tchi/{n}/fingertip"), e, atol=1e-6
+                ),
+                what=f"{name}'s fingertip at its recorded position",
+            )
+        for node in ("/viewer/trail", "/viewer/trails/right_thumb", "/tchi/right_thumb/cables"):
+            assert page.evaluate("n => !!window.__viserMutable.nodeRefFromName[n]", node), node
+        assert [r.device for r, _ in player.other_plots] == ["right thumb"]
+        assert page.get_by_text("Plots: right thumb").first.is_visible()
+        page.close()
+    finally:
+        viewer.stop()

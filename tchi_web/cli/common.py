@@ -296,3 +296,20 @@ def device_uris(command: str, values: list[str] | None, scene, default: str) -> 
             where = f" ({name})" if len(names) > 1 else ""
             raise UsageError(f"tchi-web {command}: --device{where}: {exc}") from None
     return uris
+
+
+def device_choice(command: str, args: argparse.Namespace, default: str | None = None):
+    """``serve``'s and ``train``'s ``--device`` values (`device_uris`) as the app takes them:
+    None (each device's default), one URI, or NAME -> URI on a scene with several devices.
+
+    Raises:
+        UsageError: as `device_uris`; SceneError: a scene that does not load.
+    """
+    from tchi_web.haptics.scene import load_scene
+
+    if args.device is None and default is None:
+        return None
+    scene = load_scene(scene_path(args.scene))
+    fallback = default or ("sim?script=palpate" if scene.anatomy is not None else "sim")
+    uris = device_uris(command, args.device, scene, fallback)
+    return next(iter(uris.values())) if len(uris) == 1 else uris

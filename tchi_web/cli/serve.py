@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from tchi_web.cli.common import (
+    device_choice,
     listening,
     recording_arguments,
     retention,
@@ -26,9 +27,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     scene_argument(p)
     p.add_argument(
         "--device",
+        action="append",
         default=None,
         help="device URI (default: the simulated fingertip; on a scene with the back, "
-        "sim?script=palpate, the scripted palpation session)",
+        "sim?script=palpate, the scripted palpation session); on a scene with several "
+        "devices, NAME=URI for each (repeat it)",
     )
     server_arguments(p)
     recording_arguments(p)
@@ -39,21 +42,25 @@ def serve_app(
     command: str = "serve",
     *,
     panels: Sequence[Any] | None = None,
+    device: Any = None,
     **options: Any,
 ) -> int:
     """Serve the app until SIGTERM or SIGINT (exit 0) or a lost device link (exit 3); the
-    panels installed packages name (``tchi_web.panels`` entry points) go below ``panels``."""
+    panels installed packages name (``tchi_web.panels`` entry points) go below ``panels``;
+    ``device`` as `device_choice` gives it (default: from ``args``)."""
     from tchi_web.app.panels import DEFAULT_PANELS, extension_panels
     from tchi_web.app.server import TchiApp
 
     panels = (*(DEFAULT_PANELS if panels is None else panels), *extension_panels())
+    if device is None:
+        device = device_choice(command, args)
 
     app, done = listening(
         command,
         args,
         lambda: TchiApp(
             scene_path(args.scene),
-            device=args.device,
+            device=device,
             host=args.host,
             port=args.port,
             instructor_token=args.instructor_token,

@@ -11,6 +11,7 @@ import json
 from tchi_web.cli.common import (
     UsageError,
     check_port,
+    device_choice,
     recording_arguments,
     scene_argument,
     scene_path,
@@ -38,7 +39,11 @@ def _student_options(text: str) -> dict[str, str]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     scene_argument(p)
     p.add_argument(
-        "--device", default=None, help="device URI (default: the simulated fingertip, sim)"
+        "--device",
+        action="append",
+        default=None,
+        help="device URI (default: the simulated fingertip, sim); on a scene with several "
+        "devices, NAME=URI for each (repeat it)",
     )
     p.add_argument(
         "--store",
@@ -69,17 +74,14 @@ def run(args: argparse.Namespace) -> int:
 
     if args.simulate_student is None:
         from tchi_web.app.training import TRAINING_PANELS
-        from tchi_web.devices.registry import parse_device_uri
-        from tchi_web.haptics.scene import load_scene
 
-        if args.device is None:
-            args.device = "sim"
         check_port("train", args)  # every argument checked before the store is created
-        parse_device_uri(args.device)
-        load_scene(scene_path(args.scene))
+        device = device_choice("train", args, "sim")  # and the scene loaded
         stop_signal().take()  # it creates the store now: from here a signal stops it cleanly
         store = open_store(args.store)
-        return serve_app(args, "train", store=store, panels=TRAINING_PANELS, method=args.method)
+        return serve_app(
+            args, "train", device=device, store=store, panels=TRAINING_PANELS, method=args.method
+        )
     stop_signal().release()  # a course is not a server: ^C interrupts it as anywhere
     options = _student_options(args.simulate_student)
     if not 1 <= args.sessions <= 100:

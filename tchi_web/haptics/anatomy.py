@@ -26,9 +26,12 @@ import math
 from dataclasses import asdict, dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:
+    import trimesh
 
 __all__ = [
     "LEVELS",
@@ -260,6 +263,8 @@ def display_torso(p: BackParameters, step: float = 0.008, across: int = 72) -> T
 def _grid_surface(points: np.ndarray) -> trimesh.Trimesh:
     """A surface through a grid of points, (rows, columns, 3) m: two triangles a cell,
     outward normals towards the base (-y)."""
+    import trimesh  # imported when a mesh is built: a second of start-up
+
     ns, nw = points.shape[:2]
     idx = np.arange(ns * nw).reshape(ns, nw)
     a, b = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
@@ -286,6 +291,8 @@ def _skin_normal(p, frame, s, w, levels, h=1e-5):
 
 def _ellipsoid(centre, axes, radii, subdivisions):
     """An icosphere scaled to ``radii`` along the columns of ``axes`` and moved to ``centre``."""
+    import trimesh  # imported when a mesh is built: a second of start-up
+
     sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
     vertices = sphere.vertices * radii @ axes.T + centre
     return trimesh.Trimesh(vertices, sphere.faces, process=False)
@@ -345,6 +352,8 @@ def _vertebra(p, frame, s_k, index, tip_target_depth, skin_d):
 
 def generate_back(parameters: BackParameters | None = None) -> Anatomy:
     """Generate the back, spine, tissue depths and landmarks (deterministic)."""
+    import trimesh  # imported when a mesh is built: a second of start-up
+
     p = parameters or BackParameters()
     frame = _Frame(p)
     levels = _level_positions(p)
@@ -452,6 +461,8 @@ def write_back(anatomy: Anatomy, out: Path = ASSETS) -> None:
 
 
 def _load_ply(path: Path) -> trimesh.Trimesh:
+    import trimesh  # imported when a mesh is built: a second of start-up
+
     mesh = trimesh.load(path, process=False)
     if not isinstance(mesh, trimesh.Trimesh):
         raise TypeError(f"{path}: the bundled asset is not a single triangle mesh")

@@ -19,11 +19,14 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from tchi_web.haptics._proxy import Kernel
+
+if TYPE_CHECKING:
+    import trimesh
 
 __all__ = [
     "MAX_EXTENT_M",
@@ -129,6 +132,8 @@ def clean_mesh(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, MeshReport]:
     closed mesh's faces are turned so that every normal points out of its part. A mesh that is
     not watertight is kept: it is touched from the side its normals face, and flagged.
     """
+    import trimesh  # imported when a mesh is built: a second of start-up
+
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     keys = np.round(vertices / MERGE_M).astype(np.int64)
@@ -191,6 +196,8 @@ def load_mesh(path: str | Path, *, scale: float = 1.0) -> tuple[trimesh.Trimesh,
         MeshError: missing or unreadable file, no triangles, non-finite vertices, more than
             `MAX_TRIANGLES` triangles or larger than `MAX_EXTENT_M` after scaling.
     """
+    import trimesh  # imported when a mesh is built: a second of start-up
+
     path = Path(path)
     if not path.is_file():
         raise MeshError(f"{path}: no such mesh file")

@@ -20,10 +20,9 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Literal, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol, TypeVar
 
 import numpy as np
-import trimesh
 
 from tchi_web.core import Geometry, TchiError, Vec3, VecLike
 from tchi_web.haptics.anatomy import ASSETS, Anatomy, load_back
@@ -38,6 +37,9 @@ from tchi_web.haptics.render import (
     Ramp,
     Tissue,
 )
+
+if TYPE_CHECKING:
+    import trimesh
 
 __all__ = [
     "OBJECT_TYPES",
