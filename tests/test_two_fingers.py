@@ -468,13 +468,14 @@ def test_json_of_the_training_store_is_sorted(tmp_path):
 # ------------------------------------------------------------------ the app
 
 
-def test_the_app_draws_and_drives_both_devices(browser, make_app):
+def test_the_app_draws_and_drives_both_devices(browser, make_app, tmp_path):
     """``serve`` on the two-thumb scene: each device under ``/tchi/<name>/`` (base, cables,
     fingertip, tetrahedron, forces, hand), both palpating, their own panels; dragging the
-    right hand moves the right finger only; a device panel's edit moves that device's base."""
+    right hand moves the right finger only; a device panel's edit moves that device's base;
+    the session's recording holds both devices."""
     from webpage import node_position, open_page, unlock, wait_for
 
-    app = make_app(TWO, record=False)
+    app = make_app(TWO, recordings=tmp_path)
     assert [f.name for f in app.fingers] == ["left thumb", "right thumb"]
     page = open_page(browser, app.url, node="/tchi/left_thumb/fingertip")
     names = page.evaluate("() => Object.keys(window.__viserSceneTree.getState())")
@@ -522,6 +523,15 @@ def test_the_app_draws_and_drives_both_devices(browser, make_app):
     )
     assert node_position(page, "/tchi/left_thumb/base/B1")[0] == pytest.approx(-0.106 - 1.2)
     page.close()
+    recording = app.station.recording
+    assert recording is not None
+    app.station.stop_recording()
+    wait_for(lambda: len(read_recording(recording)) > 2000, what="the recording's rows")
+    rec = read_recording(recording)
+    assert [d["name"] for d in rec.devices] == ["left thumb", "right thumb"]
+    left, right = rec.finger("left thumb"), rec.finger("right thumb")
+    assert len(left) == len(right) > 1000 and np.array_equal(left.data["t"], right.data["t"])
+    assert np.isfinite(left.data["clearance"]).all()
 
 
 def test_the_viewer_draws_every_fingertip_trail_and_plot(browser, cli_here, tmp_path):

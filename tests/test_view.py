@@ -73,7 +73,9 @@ def test_each_paper_example_opens_on_the_device_view(k, make_app):
 
 
 def test_the_base_is_drawn_where_the_device_view_puts_it(browser, make_app):
-    app = make_app("paper_example_2.toml", lighting="image")
+    # lit plain: the base's lines are unlit, and where they land is the camera's doing (the
+    # default light's picture is judged on the back, below)
+    app = make_app("paper_example_2.toml")
     pose = camera_pose("Device", app.station.scene, np.asarray(app.station.scene.start))
     page = open_page(browser, app.url, sharp=True)
     image = screenshot(page, "default_paper_example_2.png")
