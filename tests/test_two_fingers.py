@@ -534,8 +534,12 @@ def test_the_app_draws_and_drives_both_devices(browser, make_app, tmp_path):
     assert np.isfinite(left.data["clearance"]).all()
 
 
-def test_the_viewer_draws_every_fingertip_trail_and_plot(browser, cli_here, tmp_path):
-    from webpage import TOKEN, free_port, node_position, open_page, wait_for
+def test_the_viewer_draws_every_fingertip_trail_and_plot(cli_here, tmp_path):
+    """The session viewer on a two-finger recording, to a headless client (a real viser
+    server and websocket; the page's drawing of nodes is the browser tests' subject): each
+    device's fingertip where its row puts it, each one's trail, cables and plots."""
+    from guiclient import GuiClient
+    from webpage import TOKEN, free_port, wait_for
 
     from tchi_web.app.viewer import RecordingViewer
 
@@ -545,24 +549,32 @@ def test_the_viewer_draws_every_fingertip_trail_and_plot(browser, cli_here, tmp_
     viewer = RecordingViewer(
         [out], recordings=tmp_path, port=free_port(), instructor_token=TOKEN, lighting="plain"
     )
+    client = GuiClient(viewer.url)
     try:
-        page = open_page(browser, viewer.url, node="/tchi/right_thumb/fingertip")
-        wait_for(lambda: viewer.players, what="the browser's player")
+        wait_for(lambda: viewer.players, what="the client's player")
         player = next(iter(viewer.players.values()))
         player.seek(2.0)
+
+        def last_position(name: str):
+            moved = [m for m in list(client.messages) if m.get("type") == "SetPositionMessage"]
+            at = [m["position"] for m in moved if m.get("name") == name]
+            return at[-1] if at else None
+
         for k, name in enumerate(("left_thumb", "right_thumb")):
             rows = rec.finger(k).data
             expected = [float(rows[c][2000]) for c in "xyz"]
             wait_for(
-                lambda n=name, e=expected: np.allclose(
-                    node_position(page, f"/tchi/{n}/fingertip"), e, atol=1e-6
+                lambda n=name, e=expected: (
+                    (got := last_position(f"/tchi/{n}/fingertip")) is not None
+                    and np.allclose(got, e, atol=1e-6)
                 ),
                 what=f"{name}'s fingertip at its recorded position",
             )
+        names = {m.get("name") for m in list(client.messages)}
         for node in ("/viewer/trail", "/viewer/trails/right_thumb", "/tchi/right_thumb/cables"):
-            assert page.evaluate("n => !!window.__viserMutable.nodeRefFromName[n]", node), node
+            assert node in names, node
         assert [r.device for r, _ in player.other_plots] == ["right thumb"]
-        assert page.get_by_text("Plots: right thumb").first.is_visible()
-        page.close()
+        assert client.seen("Plots: right thumb") and client.seen("Plots: left thumb")
     finally:
+        client.close()
         viewer.stop()
