@@ -10,6 +10,7 @@ import json
 import math
 import sys
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,6 +26,9 @@ from tchi_web.cli.common import (
 from tchi_web.core import (
     VecLike,
 )
+
+if TYPE_CHECKING:
+    from tchi_web.devices.servo import LoopStats
 
 PLAYBACK_MISS_N = 1.0
 """Haptic playback: a tick is not rendered as asked when the rendered force misses the guiding
@@ -231,23 +235,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{stats.held_off} (for {stats.held_off_s:.3f} s in all)")
     if args.json:
         print(json.dumps(summary))
-    if stats.gave_up:
-        print(f"tchi-web run: {stats.message}; cables commanded to t_min", file=sys.stderr)
-        return 4
-    if stats.link_lost:
-        print(
-            f"tchi-web run: device link lost ({stats.message}); cables commanded to t_min",
-            file=sys.stderr,
-        )
-        return 3
-    if stats.record_error:
-        print(
-            f"tchi-web run: recording stopped ({stats.record_error}); the rows before it are "
-            "readable",
-            file=sys.stderr,
-        )
-        return 5
-    return 0
+    return _exit_status([("", stats)], stats.record_error)
 
 
 def _run_group(args: argparse.Namespace, scene, uris: dict[str, str]) -> int:
@@ -343,21 +331,28 @@ def _run_group(args: argparse.Namespace, scene, uris: dict[str, str]) -> int:
     )
     if args.json:
         print(json.dumps(summary))
-    for name, loop in zip(uris, loops, strict=True):
-        st = loop.stats
+    named = [(name, loop.stats) for name, loop in zip(uris, loops, strict=True)]
+    return _exit_status(named, first.record_error)
+
+
+def _exit_status(devices: list[tuple[str, LoopStats]], record_error: str) -> int:
+    """How a run ended, for its exit status, with one line on stderr: 4 when a device kept
+    faulting, 3 when a link was lost (the device named when there are several), 5 when the
+    recording stopped, else 0."""
+    for name, st in devices:
+        who = f"{name}: " if name else ""
         if st.gave_up:
-            print(f"tchi-web run: {name}: {st.message}; cables commanded to t_min", file=sys.stderr)
+            print(f"tchi-web run: {who}{st.message}; cables commanded to t_min", file=sys.stderr)
             return 4
         if st.link_lost:
             print(
-                f"tchi-web run: {name}: device link lost ({st.message}); cables commanded to t_min",
+                f"tchi-web run: {who}device link lost ({st.message}); cables commanded to t_min",
                 file=sys.stderr,
             )
             return 3
-    if first.record_error:
+    if record_error:
         print(
-            f"tchi-web run: recording stopped ({first.record_error}); the rows before it are "
-            "readable",
+            f"tchi-web run: recording stopped ({record_error}); the rows before it are readable",
             file=sys.stderr,
         )
         return 5

@@ -22,6 +22,14 @@ from tchi_web.core import (
 )
 
 
+def _check_palpation(args: argparse.Namespace) -> None:
+    """The scripted palpation's --duration (s) and --rate (Hz)."""
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError(f"tchi-web simulate: --duration must be > 0 s, got {args.duration:g}")
+    if not (math.isfinite(args.rate) and 10 <= args.rate <= 10_000):
+        raise UsageError(f"tchi-web simulate: --rate must be 10..10000 Hz, got {args.rate:g}")
+
+
 def _samples(args: argparse.Namespace, scene) -> Iterator[tuple[str, float, Any]]:
     """(where, t, position) of each step: the trajectory file's rows, or the palpation."""
     from tchi_web.haptics.trajectory import palpation_trajectory, read_trajectory
@@ -34,10 +42,7 @@ def _samples(args: argparse.Namespace, scene) -> Iterator[tuple[str, float, Any]
         raise UsageError(
             f"tchi-web simulate: {args.scene} has no back to palpate: give --trajectory"
         )
-    if not (math.isfinite(args.duration) and args.duration > 0):
-        raise UsageError(f"tchi-web simulate: --duration must be > 0 s, got {args.duration:g}")
-    if not (math.isfinite(args.rate) and 10 <= args.rate <= 10_000):
-        raise UsageError(f"tchi-web simulate: --rate must be 10..10000 Hz, got {args.rate:g}")
+    _check_palpation(args)
     _, points = palpation_trajectory(scene.anatomy, rate_hz=args.rate)
     for k in range(round(args.duration * args.rate)):  # the closed path, again and again
         yield f"t = {k / args.rate:.3f} s", k / args.rate, points[k % len(points)]
@@ -114,7 +119,7 @@ def _simulate_fingers(args: argparse.Namespace, scene) -> int:
     device's filter; one row per device per step, with the clearance between them."""
     import numpy as np
 
-    from tchi_web.core import closest_approach
+    from tchi_web.core import device_clearances
     from tchi_web.devices.recording import Recorder, TickState, scene_meta
     from tchi_web.devices.simulated import PAIRED_TRAVEL_S
     from tchi_web.haptics.scene import HapticPipeline
@@ -127,10 +132,7 @@ def _simulate_fingers(args: argparse.Namespace, scene) -> int:
         )
     if scene.anatomy is None:
         raise UsageError(f"tchi-web simulate: {args.scene} has no back to palpate")
-    if not (math.isfinite(args.duration) and args.duration > 0):
-        raise UsageError(f"tchi-web simulate: --duration must be > 0 s, got {args.duration:g}")
-    if not (math.isfinite(args.rate) and 10 <= args.rate <= 10_000):
-        raise UsageError(f"tchi-web simulate: --rate must be 10..10000 Hz, got {args.rate:g}")
+    _check_palpation(args)
     views = [scene.for_device(name) for name in scene.device_names]
     paths = []
     for view in views:
@@ -146,7 +148,7 @@ def _simulate_fingers(args: argparse.Namespace, scene) -> int:
     pipelines = [HapticPipeline(view) for view in views]
     for pipeline, points in zip(pipelines, paths, strict=True):
         pipeline.reset(points[0])
-    bases = [view.placement.base_points(view.geometry) for view in views]
+    bases = [tuple(map(tuple, v.placement.base_points(v.geometry).tolist())) for v in views]
     meta = scene_meta(scene, views=views, device="simulate", trajectory="palpate")
     recorder = Recorder.for_output(args.out, objects=[o.name for o in scene.objects], meta=meta)
     n = round(args.duration * args.rate)
@@ -160,15 +162,9 @@ def _simulate_fingers(args: argparse.Namespace, scene) -> int:
                 pipeline.step(t, points[k % len(points)])
                 for pipeline, points in zip(pipelines, paths, strict=True)
             ]
-            clearance = [math.inf] * len(steps)
-            for i in range(len(steps)):
-                for j in range(i + 1, len(steps)):
-                    d = closest_approach(
-                        bases[i], steps[i].position, bases[j], steps[j].position
-                    ).distance_m
-                    clearance[i], clearance[j] = min(clearance[i], d), min(clearance[j], d)
-            closest = min(closest, *clearance)
-            too_close += min(clearance) < scene.clearance_m
+            clearance, least, _ = device_clearances(bases, [step.position for step in steps])
+            closest = min(closest, least)
+            too_close += least < scene.clearance_m
             for d, (view, step) in enumerate(zip(views, steps, strict=True)):
                 at = view.placement.to_device(np.asarray(step.position))
                 L = inverse_kinematics(view.geometry, at).tolist()

@@ -36,6 +36,7 @@ from tchi_web.core.placement import (
     clearance_floats,
     clearances,
     closest_approach,
+    device_clearances,
     segment_distances,
 )
 from tchi_web.core.workspace import WorkspaceMap, evaluate_workspace, feasible_forces, grid_points
@@ -67,6 +68,7 @@ __all__ = [
     "clearance_floats",
     "clearances",
     "closest_approach",
+    "device_clearances",
     "evaluate_workspace",
     "feasible_forces",
     "forward_kinematics",

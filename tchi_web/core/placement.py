@@ -30,6 +30,7 @@ __all__ = [
     "clearance_floats",
     "clearances",
     "closest_approach",
+    "device_clearances",
     "segment_distances",
 ]
 
@@ -266,3 +267,31 @@ def clearance_floats(
         if d < best:
             best, part_a, part_b = d, 0, j + 1
     return best, part_a, part_b
+
+
+def device_clearances(
+    bases, tips, fingertip_radius_m: float = THIMBLE_RADIUS_M
+) -> tuple[list[float], float, tuple[int, int, int, int]]:
+    """Every pair of several devices at one pose (`clearance_floats`), on floats.
+
+    Args:
+        bases: each device's three base points (floats, world, m); tips: each one's fingertip
+            (3 floats, m), or None when it has none yet (it is left out).
+    Returns:
+        each device's least distance to another's cables and thimble (m, inf when alone),
+        the least of all (m), and what was closest: (device i, its part, device j, its part),
+        a part being a cable's number 1-3 or 0 for the fingertip.
+    """
+    each = [math.inf] * len(bases)
+    worst, parts = math.inf, (0, 0, 0, 0)
+    for i in range(len(bases)):
+        for j in range(i + 1, len(bases)):
+            if tips[i] is None or tips[j] is None:
+                continue
+            d, part_i, part_j = clearance_floats(
+                bases[i], tips[i], bases[j], tips[j], fingertip_radius_m
+            )
+            each[i], each[j] = min(each[i], d), min(each[j], d)
+            if d < worst:
+                worst, parts = d, (i, part_i, j, part_j)
+    return each, worst, parts

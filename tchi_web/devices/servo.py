@@ -28,6 +28,7 @@ import math
 import os
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -44,7 +45,7 @@ from tchi_web.core import (
     UnreachableError,
     Vec3,
     VecLike,
-    clearance_floats,
+    device_clearances,
     forward_kinematics,
 )
 from tchi_web.devices.device import DeviceSample, HapticDevice
@@ -220,7 +221,45 @@ class Recovery:
             self.recoveries += 1
 
 
-class ServoLoop:
+class _Runs(ABC):
+    """What `ServoLoop` and `ServoGroup` share to run: in a thread of their own (`start`),
+    halted from a signal handler (`halt`) or stopped (`stop`); their ``run`` is
+    `run_fixed_rate`'s."""
+
+    stop_event: threading.Event
+    halted: bool
+    thread: threading.Thread | None
+
+    def _init_run(self) -> None:
+        self.stop_event = threading.Event()
+        self.halted = False  # set by `halt`, from a signal handler
+        self.thread = None
+
+    @abstractmethod
+    def run(self, duration_s: float | None = None) -> Any:
+        """Run until ``duration_s`` elapses, `stop` is called or a link is lost."""
+
+    def start(self, duration_s: float | None = None) -> threading.Thread:
+        """Run in a daemon thread; returns it."""
+        self.thread = threading.Thread(
+            target=self.run, args=(duration_s,), name="tchi-servo", daemon=True
+        )
+        self.thread.start()
+        return self.thread
+
+    def halt(self) -> None:
+        """End the run after the tick under way (its last command is t_min). Safe in a signal
+        handler: it only assigns a flag, where ``stop_event.set()`` takes a lock that the
+        interrupted thread may hold."""
+        self.halted = True
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self.stop_event.set()
+        if self.thread is not None and self.thread is not threading.current_thread():
+            self.thread.join(timeout)
+
+
+class ServoLoop(_Runs):
     """The fixed-rate haptic loop (see the module docstring).
 
     Args:
@@ -282,11 +321,9 @@ class ServoLoop:
         self.path = path
         self.realtime = realtime
         self.periods = periods or PeriodRing()
-        self.stop_event = threading.Event()
-        self.halted = False  # set by `halt`, from a signal handler
+        self._init_run()
         self.state: TickState | None = None
         self.stats = LoopStats()
-        self.thread: threading.Thread | None = None
         self._gain = 0.0
         self._armed = False
         self._resume_to = 0.0  # a bridged gap: the gain to return to over RESUME_S
@@ -383,25 +420,6 @@ class ServoLoop:
         return self._gain
 
     # ------------------------------------------------------------------ run
-    def start(self, duration_s: float | None = None) -> threading.Thread:
-        """Run in a daemon thread; returns it."""
-        self.thread = threading.Thread(
-            target=self.run, args=(duration_s,), name="tchi-servo", daemon=True
-        )
-        self.thread.start()
-        return self.thread
-
-    def halt(self) -> None:
-        """End the run after the tick under way (its last command is t_min). Safe in a signal
-        handler: it only assigns a flag, where ``stop_event.set()`` takes a lock that the
-        interrupted thread may hold."""
-        self.halted = True
-
-    def stop(self, timeout: float = 2.0) -> None:
-        self.stop_event.set()
-        if self.thread is not None and self.thread is not threading.current_thread():
-            self.thread.join(timeout)
-
     def run(self, duration_s: float | None = None) -> LoopStats:
         """Run until ``duration_s`` elapses, `stop` is called or the link is lost."""
         run_fixed_rate(self, [self], duration_s)
@@ -622,11 +640,11 @@ class ServoLoop:
         s.link = self.device.status.stats.as_dict()
 
 
-class ServoGroup:
+class ServoGroup(_Runs):
     """Several devices of one scene in one fixed-rate loop: each tick reads every device,
     renders each finger's own proxy on the same objects, maps each force through its own
     device's filter and commands them all, then measures how close the devices' cables come
-    (`closest_approach`) and records every device's row (`Recorder.append`, one row per
+    (`device_clearances`) and records every device's row (`Recorder.append`, one row per
     device per tick, in order).
 
     Each device keeps its own `ServoLoop` (``loops``, named by ``names``): its ramp, its gaps,
@@ -662,9 +680,7 @@ class ServoGroup:
         self.clearance_m = float(clearance_m)
         self.fingertip_radius_m = float(fingertip_radius_m)
         self.recorder = recorder
-        self.stop_event = threading.Event()
-        self.halted = False
-        self.thread: threading.Thread | None = None
+        self._init_run()
         self.after_tick: Callable[[ServoGroup], None] | None = None
         self.clearance = [math.nan] * len(self.loops)
         """Each device's least distance to another device's cables this tick, m."""
@@ -698,23 +714,6 @@ class ServoGroup:
         lead.recorder = recorder
         lead.drop_recorder(exc)
 
-    def start(self, duration_s: float | None = None) -> threading.Thread:
-        """Run in a daemon thread; returns it."""
-        self.thread = threading.Thread(
-            target=self.run, args=(duration_s,), name="tchi-servo", daemon=True
-        )
-        self.thread.start()
-        return self.thread
-
-    def halt(self) -> None:
-        """End the run after the tick under way (see `ServoLoop.halt`)."""
-        self.halted = True
-
-    def stop(self, timeout: float = 2.0) -> None:
-        self.stop_event.set()
-        if self.thread is not None and self.thread is not threading.current_thread():
-            self.thread.join(timeout)
-
     def run(self, duration_s: float | None = None) -> list[LoopStats]:
         """Run every device until ``duration_s`` elapses, `stop` is called or a link is lost;
         returns each device's `LoopStats`."""
@@ -736,26 +735,11 @@ class ServoGroup:
 
     def interfere(self, t: float) -> None:
         """This tick's clearance between every pair of devices (world frame), m
-        (`clearance_floats`)."""
+        (`device_clearances`)."""
         a = time.perf_counter()
-        states = [loop.state for loop in self.loops]
-        clearance = [math.inf] * len(self.loops)
-        worst, parts = math.inf, (0, 0, 0, 0)
-        for i in range(len(self.loops)):
-            for j in range(i + 1, len(self.loops)):
-                si, sj = states[i], states[j]
-                if si is None or sj is None:
-                    continue
-                d, part_i, part_j = clearance_floats(
-                    self._bases(i),
-                    si.step.position,
-                    self._bases(j),
-                    sj.step.position,
-                    self.fingertip_radius_m,
-                )
-                clearance[i], clearance[j] = min(clearance[i], d), min(clearance[j], d)
-                if d < worst:
-                    worst, parts = d, (i, part_i, j, part_j)
+        tips = [None if loop.state is None else loop.state.step.position for loop in self.loops]
+        bases = [self._bases(k) for k in range(len(self.loops))]
+        clearance, worst, parts = device_clearances(bases, tips, self.fingertip_radius_m)
         self.clearance = clearance
         self.closest_m = min(self.closest_m, worst)
         if worst < self.clearance_m:
