@@ -7,11 +7,18 @@ import numpy as np
 import pytest
 
 from tchi_web.devices.recording import read_recording, write_steps
-from tchi_web.haptics.scene import HapticPipeline
+from tchi_web.haptics.scene import FORCE_BIN_N, ContactMetrics, HapticPipeline
 from tchi_web.training.cases import load_case
 from tchi_web.training.exam import UNITS, ExamSession, unit_name
 from tchi_web.training.student import PROBE_SPEED_M_S, SimulatedStudent
-from tchi_web.training.technique import Trace, compare, technique
+from tchi_web.training.technique import (
+    PRESS_N,
+    SITE_RADIUS_M,
+    Technique,
+    Trace,
+    compare,
+    technique,
+)
 
 TICK_S = 0.001
 
@@ -66,7 +73,7 @@ def test_the_technique_figures_against_direct_computations(expert):
     assert t.press_speed_m_s == pytest.approx(PROBE_SPEED_M_S, rel=0.01)  # the probes' speed
     assert t.order == [unit_name(u) for u in UNITS]  # head to feet, left to right
     contact = reference.force_n > 0
-    dt = reference.dt()
+    dt = reference.since_last()
     assert t.contact_s == pytest.approx(dt[contact].sum())
     forces = np.sort(reference.force_n[contact])  # the ticks are 1 ms: time-weighting is even
     for q, value in ((10, t.force_p10_n), (50, t.force_p50_n), (90, t.force_p90_n)):
@@ -86,6 +93,31 @@ def test_the_exam_s_force_percentiles_are_the_trace_s_to_their_bin(expert):
     assert score.force_p90_n == did.force_percentile_n(90)
 
 
+def test_the_servo_loop_s_tick_by_tick_technique_agrees_with_the_trace_s(expert):
+    """`Technique.from_totals` (what every trial and exam stores, accumulated tick by tick in
+    the servo process) against `technique` over the same ticks, vectorised."""
+    exam, reference, sites = expert
+    metrics = ContactMetrics(
+        np.array(list(sites.values())), list(sites), SITE_RADIUS_M, press_n=PRESS_N
+    )
+    for step in exam.steps[0]:
+        metrics.observe(step.t, step)
+    ticked = Technique.from_totals([metrics.totals()])
+    direct = technique([reference], sites)
+    assert ticked.contact_s == pytest.approx(direct.contact_s, rel=1e-9)
+    assert ticked.peak_force_n == pytest.approx(direct.peak_force_n)
+    assert ticked.press_speed_m_s == pytest.approx(direct.press_speed_m_s, rel=1e-6)
+    assert ticked.near_sites_share == pytest.approx(direct.near_sites_share, rel=1e-6)
+    assert ticked.order == direct.order
+    assert ticked.dwell_s == pytest.approx(direct.dwell_s, abs=1e-4)
+    for q in ("force_p10_n", "force_p50_n", "force_p90_n"):  # to the histogram's 0.25 N bin
+        assert getattr(ticked, q) == pytest.approx(getattr(direct, q), abs=FORCE_BIN_N / 2)
+    assert set(ticked.left_right_difference_n) == set(direct.left_right_difference_n)
+    assert len(direct.left_right_difference_n) == 18  # C7 to L5, each with left and right
+    for level, v in direct.left_right_difference_n.items():
+        assert ticked.left_right_difference_n[level] == pytest.approx(v, abs=1e-3)
+
+
 def _synthetic(points, forces, n=200):
     t = np.arange(n) * TICK_S
     position = np.repeat(np.asarray(points, float)[None, :], n, 0)
@@ -99,9 +131,10 @@ def test_two_fingers_left_right_force_difference_per_level():
     right = _synthetic(sites["T6 right"], 2.25)
     t = technique([left, right], sites)
     assert t.left_right_difference_n == {"T6": pytest.approx(0.75)}
-    assert t.dwell_s["T6 left"] == pytest.approx(left.duration_s)  # half a tick at each end
+    assert t.dwell_s["T6 left"] == pytest.approx(left.duration_s)  # from the first sample on
     assert "T8 left" not in t.dwell_s
-    assert technique([left], sites).left_right_difference_n == {}
+    assert technique([left], sites).left_right_difference_n == {}  # one side only
+    assert technique([right, left], sites).left_right_difference_n == {"T6": pytest.approx(0.75)}
 
 
 def test_a_bad_trace_is_named():

@@ -19,15 +19,18 @@ the marks, Submit, End, the patient's reactions and the feedback.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import io
 import math
 import time
 import wave
+from pathlib import Path
 from typing import Any, Literal, Protocol, cast
 
 import numpy as np
 import viser
 
+from tchi_web.app.follow import recorded_comparison, recorded_traces
 from tchi_web.app.panels import Host, Panel
 from tchi_web.core import TchiError
 from tchi_web.devices.process import SetFindings, TrackPoints
@@ -123,6 +126,7 @@ class Examiner:
         self._over: dict[str, int] = {}
         self._flash_until = -math.inf
         self._started = 0.0  # monotonic s
+        self._since_s = 0.0  # the loop's time at the start, s
         self.selected: dict[int, tuple[str, str]] = {}  # client id -> its chosen segment-side
         self.sound = reaction_sound()
         api = host.server.scene
@@ -177,6 +181,7 @@ class Examiner:
             self.client_id, self.phase, self.marks, self.result = client.client_id, "exam", [], None
             self.reactions, self._over = [], {}
             self._started = time.monotonic()
+            self._since_s = station.process.time_s or 0.0
             station.process.send(SetFindings(chosen.findings))
             station.process.send(
                 TrackPoints(
@@ -253,8 +258,25 @@ class Examiner:
                 self._show_findings(result)
             else:
                 self._restore()
+        self._compare(result)
         self._refresh_results()
         self.host.sync_widgets()
+
+    def _compare(self, result: ExamResult) -> None:
+        """The exam's recorded stretch against its case's reference, when it has one: kept
+        with the exam and (in practice) told."""
+        case = self.exam.case if self.exam is not None else None
+        if case is None or case.path is None:
+            return
+        traces = recorded_traces(self.host.station, self._since_s)
+        figures = recorded_comparison(self.host.station, traces, self.store, Path(case.path).name)
+        if not figures:
+            return
+        if result.exam_id is not None:
+            self.store.set_comparison(result.exam_id, figures)
+        with self.host.station.lock:
+            if self.result is result:
+                self.result = dataclasses.replace(result, comparison=figures)
 
     def _refresh_results(self) -> None:
         trainer = self.host.trainer

@@ -10,15 +10,25 @@ contact force before the feasibility filter. The page draws each ghost where the
 says it is (`DeviceLink.guidance`) and the share of the guidance's impulse the cables could
 render: a cable device only pulls along its cables, so the rest is said, not faked.
 
-`FollowPanel` (every browser): the case (those with a reference), the pace, the guidance gain
-(instructors), Follow, Feel the expert (the device leads the finger along the expert's path at
-the strongest gain and the expert's pace, as the VHB's playback did), Stop, and the status.
+The guidance fades over a student's sessions of a case: the instructor sets the first
+session's gain and over how many sessions it fades to none (`faded_gain`, counting the student's
+stored follow sessions of the case). When the student stops, the followed stretch of the
+station's recording is measured (`technique`) and compared with the reference
+(`compare_fingers`), shown in the page and stored (`Store.add_follow`) with the gain and the
+share of the guidance the cables rendered. `recorded_comparison` is the same comparison for an
+exam of a case with a reference (`tchi_web.app.exam.Examiner`).
+
+`FollowPanel` (every browser): the student's name or ID, the case (those with a reference),
+the pace, the guidance gain and its fading (instructors), Follow, Feel the expert (the device
+leads the finger along the expert's path at the strongest gain and the expert's pace, as the
+VHB's playback did), Stop, and the status with the last session's figures.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Protocol, cast
+import time
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 import viser
@@ -28,9 +38,32 @@ from tchi_web.core import TchiError
 from tchi_web.devices.guidance import PACES, Pace
 from tchi_web.devices.process import SetGuide
 from tchi_web.devices.recording import read_recording
+from tchi_web.training.exam import UNITS, unit_name
 from tchi_web.training.store import Store
+from tchi_web.training.technique import (
+    FADE_SESSIONS,
+    FollowResult,
+    Trace,
+    compare_fingers,
+    comparison_text,
+    faded_gain,
+    technique,
+    technique_text,
+)
 
-__all__ = ["GHOST_GREEN", "PATH_HZ", "TRAIL_S", "FollowHost", "FollowPanel", "Follower"]
+if TYPE_CHECKING:
+    from tchi_web.app.station import Station
+
+__all__ = [
+    "GHOST_GREEN",
+    "PATH_HZ",
+    "TRAIL_S",
+    "FollowHost",
+    "FollowPanel",
+    "Follower",
+    "recorded_comparison",
+    "recorded_traces",
+]
 
 GHOST_GREEN = (40, 190, 120)
 PATH_HZ = 100.0
@@ -45,6 +78,47 @@ class FollowHost(Host, Protocol):
     follower: Follower | None
 
 
+def _sites(station: Station) -> dict[str, np.ndarray]:
+    anatomy = station.scene.anatomy
+    if anatomy is None:
+        return {}
+    return {unit_name(u): anatomy.segment_point(*u)[0] for u in UNITS}
+
+
+def recorded_traces(station: Station, since_s: float) -> list[Trace]:
+    """Each device's finger from the station's recording under way, from loop time
+    ``since_s`` (s) on ([] when not recording, or with under 2 rows since)."""
+    if station.recording is None:
+        return []
+    try:
+        recording = read_recording(station.recording)
+        traces = []
+        for k, device in enumerate(station.devices):
+            rows = recording.finger(k).data
+            traces.append(Trace.from_rows(rows[rows["t"] >= since_s], device.name))
+    except (OSError, TchiError, KeyError, IndexError):
+        return []
+    return traces
+
+
+def recorded_comparison(
+    station: Station, traces: list[Trace], store: Store, case_name: str
+) -> dict[str, Any]:
+    """``traces`` (`recorded_traces`) against ``case_name``'s reference (`compare_fingers`,
+    with ``reference``: its recording); {} without a reference, traces or back."""
+    reference = store.reference_of(case_name)
+    sites = _sites(station)
+    if reference is None or not traces or not sites:
+        return {}
+    try:
+        recording = read_recording(reference.recording)
+        theirs = [Trace.from_rows(recording.finger(k).data) for k in range(len(traces))]
+        figures = compare_fingers(traces, theirs, sites)
+    except (OSError, TchiError, KeyError, IndexError):
+        return {}
+    return {**figures, "reference": reference.recording}
+
+
 class Follower:
     """The station's follow mode (see the module docstring)."""
 
@@ -52,9 +126,19 @@ class Follower:
         self.host, self.store = host, store
         self.case: str | None = None
         self.client_id: int | None = None
+        self.student = ""
         self.pace: Pace = "expert"
         self.gain_n_per_m = 100.0
+        """The instructor's gain for a student's first session of a case, N/m."""
+        self.fade_sessions = FADE_SESSIONS
+        """The guidance fades to none over this many sessions (0: it does not fade)."""
+        self.session_gain_n_per_m = 0.0
+        """The gain of the session under way (after fading), N/m."""
         self.feel = False
+        self.last: FollowResult | None = None
+        """The last stopped session's figures."""
+        self._since_s = 0.0  # loop time the session began, s
+        self._started = 0.0  # s since the epoch
         self.paths: list[tuple[np.ndarray, np.ndarray]] = []
         self.message = ""
         api = host.server.scene
@@ -85,11 +169,18 @@ class Follower:
         return self.case is not None
 
     def start(
-        self, client: viser.ClientHandle, case: str, pace: Pace, *, feel: bool = False
+        self,
+        client: viser.ClientHandle,
+        case: str,
+        pace: Pace,
+        *,
+        feel: bool = False,
+        student: str = "",
     ) -> None:
-        """Follow ``case``'s reference in ``client``'s browser, at ``pace``; ``feel``: "Feel
-        the expert", the device leading the finger along the expert's path (the strongest
-        guidance, the expert's pace), as the VHB's playback did."""
+        """``student`` (kept in the store when named) follows ``case``'s reference in
+        ``client``'s browser, at ``pace``; ``feel``: "Feel the expert", the device leading the
+        finger along the expert's path (the strongest guidance, the expert's pace), as the VHB's
+        playback did."""
         station = self.host.station
         reference = self.store.reference_of(case)
         if reference is None:
@@ -108,11 +199,16 @@ class Follower:
             keep = np.searchsorted(t, np.arange(0.0, t[-1], 1.0 / PATH_HZ))
             points = np.stack([rows["x"], rows["y"], rows["z"]], axis=1)[keep].astype(float)
             paths.append((t[keep], points))
+        student = student.strip()
+        done = len(self.store.follows_of(student, case)) if student else 0
         with station.lock:
-            self.paths, self.case = paths, case
+            self.paths, self.case, self.student = paths, case, student
             self.pace = "expert" if feel else pace
             self.feel = feel
             self.client_id = client.client_id
+            self.session_gain_n_per_m = faded_gain(self.gain_n_per_m, done, self.fade_sessions)
+            self._since_s = station.process.time_s or 0.0
+            self._started = time.time()
             self._send()
             what = "feeling" if feel else "following"
             station.note("follow", f"{what} the reference of {case} ({self.pace})", case=case)
@@ -120,8 +216,8 @@ class Follower:
 
     @property
     def gain_now(self) -> float:
-        """The guidance's gain in use, N/m: the instructor's, or the strongest to feel."""
-        return GAIN_MAX_N_PER_M if self.feel else self.gain_n_per_m
+        """The guidance's gain in use, N/m: the session's (faded), or the strongest to feel."""
+        return GAIN_MAX_N_PER_M if self.feel else self.session_gain_n_per_m
 
     def _send(self) -> None:
         gain = self.gain_now
@@ -136,26 +232,63 @@ class Follower:
                 )
             )
 
-    def set_gain(self, gain_n_per_m: float) -> None:
-        """The instructor's guidance gain, N/m (0: ghosts only), from now on."""
+    def set_gain(self, gain_n_per_m: float, fade_sessions: int | None = None) -> None:
+        """The instructor's guidance gain for a first session, N/m (0: ghosts only), and over
+        how many sessions it fades; a session under way takes the new gain at once."""
         if not (math.isfinite(gain_n_per_m) and 0 <= gain_n_per_m <= GAIN_MAX_N_PER_M):
             raise TchiError(f"guidance gain must be 0-{GAIN_MAX_N_PER_M:g} N/m")
+        if fade_sessions is not None and not 0 <= fade_sessions <= 20:
+            raise TchiError(f"fade sessions must be 0-20, got {fade_sessions}")
         with self.host.station.lock:
             self.gain_n_per_m = float(gain_n_per_m)
+            if fade_sessions is not None:
+                self.fade_sessions = int(fade_sessions)
             if self.following:
+                done = len(self.store.follows_of(self.student, self.case)) if self.student else 0
+                self.session_gain_n_per_m = faded_gain(self.gain_n_per_m, done, self.fade_sessions)
                 self._send()  # the ghost starts again from the reference's start
         self.host.sync_widgets()
 
     def stop(self) -> None:
-        with self.host.station.lock:
+        """End the session: the guidance goes; the followed stretch is measured, compared with
+        the reference and (for a named student, not to feel) stored."""
+        station = self.host.station
+        with station.lock:
             if not self.following:
                 return
-            for device in self.host.station.devices:
+            for device in station.devices:
                 device.link.send(SetGuide((), ()))
             for handle in (*self.ghosts, *self.trails):
                 handle.visible = False
+            case, since = cast("str", self.case), self._since_s
+            share = self._share()
             self.case, self.client_id, self.message = None, None, ""
+        traces = recorded_traces(station, since)
+        sites = _sites(station)
+        result = FollowResult(
+            student=self.student,
+            case_name=case,
+            started=self._started,
+            duration_s=max((tr.duration_s for tr in traces), default=0.0),
+            gain_n_per_m=self.gain_now,
+            pace=self.pace,
+            guidance_share=share,
+            technique=technique(traces, sites).figures() if traces and sites else {},
+            comparison=recorded_comparison(station, traces, self.store, case),
+        )
+        if self.student and not self.feel:
+            self.store.add_follow(result)
+        self.last = result
         self.host.sync_widgets()
+
+    def _share(self) -> float | None:
+        """The share of the guidance's impulse the cables rendered, over the devices."""
+        asked = rendered = 0.0
+        for device in self.host.station.devices:
+            g = device.link.guidance()
+            if g is not None:
+                asked, rendered = asked + g["asked_ns"], rendered + g["rendered_ns"]
+        return rendered / asked if asked > 0 else None
 
     def tick(self) -> None:
         """One published state (under the app's lock): each ghost where the servo process
@@ -184,11 +317,28 @@ class Follower:
 
     def status_text(self) -> str:
         if not self.following:
-            return "Choose a case with a reference and press **Follow the expert**."
+            if self.last is None:
+                return "Choose a case with a reference and press **Follow the expert**."
+            return self.last_text()
         if self.feel:
             return f"Feeling **{self.case}**: the device leads the finger. {self.message}"
-        gain = f"guidance {self.gain_n_per_m:g} N/m" if self.gain_n_per_m > 0 else "ghosts only"
-        return f"Following **{self.case}** ({self.pace} pace, {gain}): {self.message}"
+        gain = self.session_gain_n_per_m
+        told = f"guidance {gain:.0f} N/m" if gain > 0 else "ghosts only"
+        return f"Following **{self.case}** ({self.pace} pace, {told}): {self.message}"
+
+    def last_text(self) -> str:
+        """The last stopped session: its gain, the rendered share, technique and comparison."""
+        r = self.last
+        assert r is not None
+        share = "-" if r.guidance_share is None else f"{r.guidance_share:.0%}"
+        kept = f" (kept for {r.student})" if r.student and not self.feel else ""
+        lines = [
+            f"**Followed {r.case_name}** for {r.duration_s:.1f} s{kept}: guidance "
+            f"{r.gain_n_per_m:.0f} N/m, {share} of it rendered.",
+            technique_text(r.technique),
+            comparison_text(r.comparison) or "No comparison: the station was not recording.",
+        ]
+        return "  \n".join(lines)
 
 
 class FollowPanel(Panel):
@@ -202,13 +352,16 @@ class FollowPanel(Panel):
         follower = self.host.follower
         assert follower is not None
         self.follower = follower
+        self.student = gui.add_text("Name or ID", "")
         self.case = gui.add_dropdown("Reference", follower.cases() or ("-",))
         self.pace = gui.add_dropdown("Pace", PACES, initial_value="expert")
         self.gain = gui.add_slider(
             "Guidance (N/m)", 0.0, GAIN_MAX_N_PER_M, 10.0, follower.gain_n_per_m
         )
         self.gain.on_update(self._gain)
-        self.controls.append(self.gain)
+        self.fade = gui.add_slider("Fades over (sessions)", 0, 20, 1, follower.fade_sessions)
+        self.fade.on_update(self._gain)
+        self.controls += [self.gain, self.fade]
         self.follow = gui.add_button("Follow the expert")
         self.follow.on_click(self._follow)
         self.feel = gui.add_button("Feel the expert")
@@ -231,7 +384,9 @@ class FollowPanel(Panel):
             return
         try:
             pace = cast("Pace", self.pace.value)
-            self.follower.start(event.client, self.case.value, pace, feel=feel)
+            self.follower.start(
+                event.client, self.case.value, pace, feel=feel, student=self.student.value
+            )
         except TchiError as exc:
             event.client.add_notification("Follow", str(exc), color="red")
 
@@ -239,7 +394,7 @@ class FollowPanel(Panel):
         if self.host.refuse(event):
             return
         try:
-            self.follower.set_gain(float(self.gain.value))
+            self.follower.set_gain(float(self.gain.value), int(self.fade.value))
         except TchiError as exc:
             if event.client is not None:
                 event.client.add_notification("Follow", str(exc), color="red")
@@ -250,6 +405,8 @@ class FollowPanel(Panel):
         self.stop.disabled = not f.following
         if self.gain.value != f.gain_n_per_m:
             self.gain.value = f.gain_n_per_m
+        if self.fade.value != f.fade_sessions:
+            self.fade.value = f.fade_sessions
         self.status.content = f.status_text()
 
     def update(self, readout) -> None:

@@ -94,6 +94,10 @@ class Results:
         """A student's exams (None: everyone's)."""
         return self._get("exams", student)
 
+    def technique_over_time(self):
+        """Everyone's technique over their sessions (`Store.technique_over_time`)."""
+        return self._get("technique")
+
     def standings(self):
         """Every student's `Standing` in the course (None: no course, or not asked yet)."""
         return None if self.course is None else self._get("standings")
@@ -113,7 +117,8 @@ class Results:
             keys = [k for k, at in self._wanted.items() if now - at < WANTED_S]
         queries = {"class": self.store.class_table, "sessions": self.store.sessions_of,
                    "trials": self.store.trials_of, "exams": self.store.exams_of,
-                   "standings": self._standings}  # fmt: skip
+                   "standings": self._standings,
+                   "technique": self.store.technique_over_time}  # fmt: skip
         answers = {key: queries[key[0]](*key[1:]) for key in keys}
         with self._lock:
             news = any(self._kept.get(k) != v for k, v in answers.items())
@@ -121,6 +126,19 @@ class Results:
         if news:
             for listener in list(self.listeners):
                 listener()
+
+
+def _chart(gui: viser.GuiApi, x_label: str, *lines: tuple[str, str]) -> viser.GuiUplotHandle:
+    """A dashboard chart: ``x_label`` along x, one line per (label, colour)."""
+    return gui.add_uplot(
+        data=(np.zeros(1),) * (len(lines) + 1),
+        series=(
+            viser.uplot.Series(label=x_label),
+            *(viser.uplot.Series(label=label, stroke=colour, width=2) for label, colour in lines),
+        ),
+        scales={"x": viser.uplot.Scale(time=False, auto=True)},
+        aspect=2.0,
+    )
 
 
 def _node(site: str) -> str:
@@ -538,48 +556,40 @@ class DashboardPanel(Panel):
             nobody: tuple[str, ...] = ("-",)
             self.pick = cast("viser.GuiDropdownHandle[str]", gui.add_dropdown("Student", nobody))
             self.pick.on_update(lambda _: self.show())
-            x = np.zeros(1)
-            self.curves = {}
-            for key, label in (
-                ("weber", "Weber fraction (%)"),
-                ("accuracy", "Accuracy (%)"),
-                ("time", "Detection time (s)"),
-            ):
-                self.curves[key] = gui.add_uplot(
-                    data=(x, x),
-                    series=(
-                        viser.uplot.Series(label="session"),
-                        viser.uplot.Series(label=label, stroke="#1f77b4", width=2),
-                    ),
-                    scales={"x": viser.uplot.Scale(time=False, auto=True)},
-                    aspect=2.0,
-                )
+            self.curves = {
+                "weber": _chart(gui, "session", ("Weber fraction (%)", "#1f77b4")),
+                "accuracy": _chart(gui, "session", ("Accuracy (%)", "#1f77b4")),
+                "time": _chart(gui, "session", ("Detection time (s)", "#1f77b4")),
+            }
             self.session_pick = cast(
                 "viser.GuiDropdownHandle[str]", gui.add_dropdown("Session", nobody)
             )
             self.session_pick.on_update(lambda _: self._show_trials())
             self.trials = gui.add_markdown("")
             self.exam_curves = {
-                "scores": gui.add_uplot(
-                    data=(np.zeros(1),) * 4,
-                    series=(
-                        viser.uplot.Series(label="exam"),
-                        viser.uplot.Series(label="sensitivity (%)", stroke="#0072B2", width=2),
-                        viser.uplot.Series(label="specificity (%)", stroke="#E69F00", width=2),
-                        viser.uplot.Series(label="coverage (%)", stroke="#009E73", width=2),
-                    ),
-                    scales={"x": viser.uplot.Scale(time=False, auto=True)},
-                    aspect=2.0,
+                "scores": _chart(
+                    gui,
+                    "exam",
+                    ("sensitivity (%)", "#0072B2"),
+                    ("specificity (%)", "#E69F00"),
+                    ("coverage (%)", "#009E73"),
                 ),
-                "force": gui.add_uplot(
-                    data=(np.zeros(1),) * 3,
-                    series=(
-                        viser.uplot.Series(label="exam"),
-                        viser.uplot.Series(label="median press (N)", stroke="#0072B2", width=2),
-                        viser.uplot.Series(label="class median (N)", stroke="#999999", width=2),
-                    ),
-                    scales={"x": viser.uplot.Scale(time=False, auto=True)},
-                    aspect=2.0,
+                "force": _chart(
+                    gui, "exam", ("median press (N)", "#0072B2"), ("class median (N)", "#999999")
+                ),
+                "technique": _chart(
+                    gui,
+                    "session",
+                    ("median press (N)", "#0072B2"),
+                    ("class median (N)", "#999999"),
+                    ("pressing in (cm/s, mean)", "#D55E00"),
+                ),
+                "expert": _chart(
+                    gui,
+                    "against the expert",
+                    ("coverage (%)", "#009E73"),
+                    ("class coverage (%)", "#999999"),
+                    ("force error (% of peak)", "#CC79A7"),
                 ),
             }
             self.exams = gui.add_markdown("")
@@ -631,6 +641,7 @@ class DashboardPanel(Panel):
         self.standards.content = self._standards_text()
         self.exams.content = self._exams_text(name)
         self._plot_exams(name)
+        self._plot_technique(name)
 
     def _plot_exams(self, name: str) -> None:
         """The chosen student's exams over time (scores; median press force beside the
@@ -657,6 +668,47 @@ class DashboardPanel(Panel):
             known = [v for v in at if v is not None]
             cohort.append(float(np.median(known)) if known else math.nan)
         self.exam_curves["force"].data = (k, mine, np.array(cohort))
+
+    def _plot_technique(self, name: str) -> None:
+        """The chosen student's technique over their sessions (compliance sessions, exams and
+        follow sessions, in time order) beside the class's median at the same session number;
+        and, over the sessions with a reference (exams, follow sessions), the coverage of the
+        expert's points and the force error, beside the class's median coverage."""
+        rows = self.results.technique_over_time() or []
+        if name == "-" or not any(r.student == name for r in rows):
+            return
+        nth: dict[str, list] = {}
+        against: dict[str, list] = {}
+        for r in rows:
+            nth.setdefault(r.student, []).append(r)
+            if r.coverage is not None:
+                against.setdefault(r.student, []).append(r)
+
+        def value(v: float | None, scale: float = 1.0) -> float:
+            return math.nan if v is None else scale * v
+
+        def class_median(groups: dict[str, list], i: int, key: str, scale: float) -> float:
+            known = [getattr(g[i], key) for g in groups.values() if len(g) > i]
+            known = [v for v in known if v is not None]
+            return scale * float(np.median(known)) if known else math.nan
+
+        mine = nth[name]
+        k = np.arange(1, len(mine) + 1, dtype=float)
+        self.exam_curves["technique"].data = (
+            k,
+            np.array([value(r.force_p50_n) for r in mine]),
+            np.array([class_median(nth, i, "force_p50_n", 1.0) for i in range(len(mine))]),
+            np.array([value(r.press_speed_m_s, 100.0) for r in mine]),
+        )
+        led = against.get(name, [])
+        if led:
+            k = np.arange(1, len(led) + 1, dtype=float)
+            self.exam_curves["expert"].data = (
+                k,
+                np.array([value(r.coverage, 100.0) for r in led]),
+                np.array([class_median(against, i, "coverage", 100.0) for i in range(len(led))]),
+                np.array([value(r.force_error_relative, 100.0) for r in led]),
+            )
 
     def _standards_text(self) -> str:
         """The course's pass standards and each student's standing (from `Results`)."""

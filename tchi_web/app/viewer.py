@@ -72,8 +72,11 @@ from tchi_web.devices.review import (
     find_events,
     normal_force,
 )
+from tchi_web.haptics.objects import SceneError
 from tchi_web.haptics.scene import DeviceSlot, Scene
+from tchi_web.training.cases import CASES, load_case
 from tchi_web.training.exam import UNITS, unit_name
+from tchi_web.training.store import Store, open_store
 from tchi_web.training.technique import Trace, compare, technique
 
 __all__ = [
@@ -390,6 +393,7 @@ class ClientPlayer:
         with self.technique_folder:
             self.technique_text = gui.add_markdown("")
             self.aligned: viser.GuiUplotHandle | None = None
+            ReferenceMarker(self, gui)
         with gui.add_folder("Export the range", expand_by_default=False):
             for label, kind in (("CSV", "csv"), ("MCAP", "mcap"), ("HTML replay", "html")):
                 button = gui.add_button(f"Export {label}")
@@ -729,6 +733,35 @@ class ClientPlayer:
         self.client.add_notification(title, body, color=colour, auto_close_seconds=8.0)  # type: ignore[arg-type]
 
 
+class ReferenceMarker:
+    """The Technique folder's "Mark as the case's reference" (instructors): the recording
+    becomes the chosen bundled case's expert reference in the viewer's results store (what
+    ``tchi-web reference REC --case CASE`` does), for the training page's follow mode and the
+    comparisons after exams."""
+
+    def __init__(self, player: ClientPlayer, gui: viser.GuiApi):
+        self.player = player
+        names = tuple(p.name for p in sorted(CASES.glob("*.toml"))) or ("-",)
+        self.case = gui.add_dropdown("Case", names)
+        self.by = gui.add_text("Marked by", "")
+        self.button = gui.add_button("Mark as the case's reference")
+        self.button.on_click(self._mark)
+
+    def _mark(self, event: viser.GuiEvent) -> None:
+        player = self.player
+        if not player.instructor:
+            player._tell("Instructor only", "Marking a reference needs the instructor token.")
+            return
+        try:
+            text = player.viewer.mark_reference(
+                player.review, self.case.value, marked_by=self.by.value
+            )
+        except TchiError as exc:
+            player._tell("Not marked", str(exc))
+            return
+        player._tell("Reference", text, colour="blue")
+
+
 def _absolute(events: list[Event], t0: float) -> list[Event]:
     return [replace(e, t=e.t + t0) for e in events]
 
@@ -741,8 +774,11 @@ class RecordingViewer:
         recordings: the folder whose recordings the browsers can pick (default
             `recordings_dir`).
         host, port: where to serve (127.0.0.1 unless told otherwise).
-        instructor_token: the token that allows deleting recordings (random if None).
+        instructor_token: the token that allows deleting recordings and marking references
+            (random if None).
         lighting: how the 3D view is lit (`Lighting`: "plain" for computers without a GPU).
+        store: the results store's URL where references are marked (None: the default
+            SQLite store, opened on the first mark).
 
     Raises:
         RecordingError: a file given is not a readable recording.
@@ -757,9 +793,12 @@ class RecordingViewer:
         port: int = 8081,
         instructor_token: str | None = None,
         lighting: Lighting = "image",
+        store: str | None = None,
     ):
         check_lighting(lighting)  # before anything starts
         self.lighting: Lighting = lighting
+        self.store_url = store
+        self._store: Store | None = None
         self.folder = Path(recordings) if recordings is not None else recordings_dir()
         self.token = instructor_token or secrets.token_urlsafe(9)
         self.lock = threading.RLock()
@@ -822,6 +861,38 @@ class RecordingViewer:
             if cached is None or cached[0] != stamp:
                 self._reviews[path] = (stamp, Review.open(path))
             return self._reviews[path][1]
+
+    def mark_reference(self, review: Review, case_name: str, *, marked_by: str = "") -> str:
+        """Make ``review``'s recording the expert reference of the bundled case
+        ``case_name``; what was done, said in a sentence.
+
+        Raises:
+            TchiError: no such case, a case with another number of fingers, no file, or a
+                store that cannot be opened.
+        """
+        path = review.recording.path
+        if path is None:
+            raise TchiError("the recording has no file to mark")
+        try:
+            case = load_case(case_name)
+        except SceneError as exc:
+            raise TchiError(str(exc)) from None
+        wanted = len(case.scene().devices)
+        if len(review.fingers) != wanted:
+            raise TchiError(
+                f"{path.name} has {len(review.fingers)} finger(s), the case {case_name} {wanted}"
+            )
+        with self.lock:
+            if self._store is None:
+                self._store = open_store(self.store_url)
+            self._store.set_reference(
+                case_name,
+                str(Path(path).resolve()),
+                fingers=tuple(d["name"] for d in review.recording.devices),
+                duration_s=review.duration_s,
+                marked_by=marked_by.strip(),
+            )
+        return f"{path.name} is the reference of {case_name} now."
 
     def open(self, path: str | Path) -> Review:
         """Make ``path`` the recording new browsers open first."""

@@ -44,7 +44,7 @@ def _traces(path: str, finger: str | None):
 def run(args: argparse.Namespace) -> int:
     from tchi_web.devices.recording import recorded_scene
     from tchi_web.training.exam import UNITS, unit_name
-    from tchi_web.training.technique import compare, technique
+    from tchi_web.training.technique import compare_fingers, technique
 
     recording, traces = _traces(args.file, args.finger)
     scene, _ = recorded_scene(recording.meta)
@@ -60,24 +60,8 @@ def run(args: argparse.Namespace) -> int:
                 f"tchi-web technique: {args.reference} has {len(theirs)} finger(s), "
                 f"{args.file} {len(traces)}: give --finger"
             )
-        rows = [compare(s, r, sites) for s, r in zip(traces, theirs, strict=True)]
-        c = rows[0]
         out["reference"] = args.reference
-        out.update(
-            coverage=c.coverage,
-            expert_points=c.expert_points,
-            covered=c.covered,
-            order_tau=c.order_tau,
-            force_error_rms_n=c.force_error_rms_n,
-            force_error_relative=c.force_error_relative,
-            peak_ratio=c.peak_ratio,
-        )
-        if len(rows) > 1:
-            out["per_finger"] = {
-                t.name: {"coverage": r.coverage, "force_error_rms_n": r.force_error_rms_n,
-                         "order_tau": r.order_tau}
-                for t, r in zip(traces, rows, strict=True)
-            }  # fmt: skip
+        out.update(compare_fingers(traces, theirs, sites))
     if args.json:
         print(json.dumps(out))
         return 0
@@ -86,18 +70,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _technique_row(t) -> dict:
-    return {
-        "force_p10_n": t.force_p10_n,
-        "force_median_n": t.force_p50_n,
-        "force_p90_n": t.force_p90_n,
-        "peak_force_n": t.peak_force_n,
-        "press_speed_m_s": t.press_speed_m_s,
-        "contact_s": t.contact_s,
-        "near_sites_share": t.near_sites_share,
-        "order": t.order,
-        "dwell_s": t.dwell_s,
-        "left_right_difference_n": t.left_right_difference_n,
-    }
+    row = t.figures()
+    row["force_median_n"] = row.pop("force_p50_n")
+    return row
 
 
 def _number(v, fmt: str) -> str:
@@ -105,23 +80,18 @@ def _number(v, fmt: str) -> str:
 
 
 def _text(out: dict) -> str:
+    from tchi_web.training.technique import comparison_text
+
     lines = [
         f"{out['file']}: {out['contact_s']:.1f} s in contact, press force 10th/median/90th "
         f"percentile {_number(out['force_p10_n'], '.2f')}/{_number(out['force_median_n'], '.2f')}"
         f"/{_number(out['force_p90_n'], '.2f')} N, peak {out['peak_force_n']:.2f} N",
-        f"pressing speed (median going in) {_number(out['press_speed_m_s'], '.3f')} m/s; near a "
+        f"pressing speed (mean going in) {_number(out['press_speed_m_s'], '.3f')} m/s; near a "
         f"segment-side {_number(out['near_sites_share'], '.0%')} of the time in contact; "
         f"{len(out['order'])} segment-sides pressed",
     ]
     for level, v in out["left_right_difference_n"].items():
-        lines.append(f"left-right force difference at {level}: {v:.2f} N (mean)")
+        lines.append(f"left - right mean force at {level}: {v:+.2f} N")
     if "reference" in out:
-        lines.append(
-            f"against {out['reference']}: coverage {_number(out['coverage'], '.0%')} "
-            f"({out['covered']} of the expert's {out['expert_points']} pressed points within "
-            f"10 mm), force error after warping {out['force_error_rms_n']:.2f} N RMS "
-            f"({_number(out['force_error_relative'], '.1%')} of the expert's peak), peak ratio "
-            f"{_number(out['peak_ratio'], '.2f')}, order agreement (Kendall's tau) "
-            f"{_number(out['order_tau'], '.2f')}"
-        )
+        lines.append(f"{out['reference']}: {comparison_text(out)}")
     return "\n".join(lines)

@@ -1,7 +1,8 @@
 """Serve the training page (the Virtual Haptic Back task with feedback, the diagnostic exam on
-patient cases, scores stored in the results store, the instructor dashboard with the course's
-pass standards), or run a simulated student against the store with --simulate-student: its
-compliance course, one exam on a case (--case) or a course of exams (--exam).
+patient cases, following an expert's reference, scores stored in the results store, the
+instructor dashboard with the course's pass standards), or run a simulated student against the
+store with --simulate-student: its compliance course, one exam on a case (--case), a course of
+exams (--exam), or sessions following the case's reference with fading guidance (--follow).
 """
 
 from __future__ import annotations
@@ -22,10 +23,10 @@ from tchi_web.cli.common import (
 )
 from tchi_web.cli.serve import serve_app
 
-STUDENT_KEYS = ("weber", "final", "name", "seed", "noise", "coverage")
+STUDENT_KEYS = ("weber", "final", "name", "seed", "noise", "coverage", "error", "lag")
 
 
-def _student_options(text: str) -> dict[str, str]:
+def _student_options(text: str, *, follow: bool = False) -> dict[str, str]:
     options = {}
     for part in text.split(","):
         key, eq, value = part.partition("=")
@@ -35,7 +36,7 @@ def _student_options(text: str) -> dict[str, str]:
                 + ", ".join(f"{k}=" for k in STUDENT_KEYS)
             )
         options[key.strip()] = value.strip()
-    if "weber" not in options:
+    if "weber" not in options and not follow:
         raise UsageError("tchi-web train: --simulate-student needs weber=W (a fraction)")
     return options
 
@@ -69,8 +70,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run a simulated student's compliance course (pre-test, practice sessions, "
         "post-test) instead of serving; with --case one exam, with --exam a course of exams "
         "(noise: its exam noise, 1 = typical, 0 = perfect; coverage: the share of the back it "
-        "probes)",
+        "probes); with --follow, error=M and lag=S: how far off (m) and how late (s) it "
+        "follows at first",
     )
+    _follow_arguments(p)
     p.add_argument(
         "--case",
         default=None,
@@ -93,6 +96,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the results as JSON")
 
 
+def _follow_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--follow",
+        action="store_true",
+        help="with --simulate-student and --case: --sessions sessions following the case's "
+        "reference (a zero-noise simulated expert's exam, recorded and marked, if it has none), "
+        "the guidance fading from --gain over --fade sessions",
+    )
+    p.add_argument(
+        "--gain", type=float, default=300.0, help="--follow: the first session's guidance, N/m"
+    )
+    p.add_argument(
+        "--fade", type=int, default=5, help="--follow: sessions the guidance fades over (0: none)"
+    )
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        help="--follow: follow the reference's first SECONDS (default: all of it)",
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     course = _course(args)
     case = None if args.case is None else _case(args.case)
@@ -103,6 +128,10 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("tchi-web train: --case and --exam: one exam or a course, not both")
     from tchi_web.training.store import open_store
 
+    if args.follow:
+        if case is None:
+            raise UsageError("tchi-web train: --follow needs --case (whose reference to follow)")
+        return _follow(args, case, open_store(args.store))
     student, name, seed = _student(args)
     store = open_store(args.store)
     if case is not None:
@@ -189,6 +218,166 @@ def _student(args: argparse.Namespace):
     except ParameterError as exc:
         raise UsageError(f"tchi-web train: --simulate-student: {exc}") from None
     return student, options.get("name", f"simulated weber={weber:g}"), seed
+
+
+def _follower(args: argparse.Namespace):
+    """The simulated follower ``--simulate-student`` describes, and its name (the follow
+    options checked first)."""
+    from tchi_web.core import ParameterError
+    from tchi_web.training.student import SimulatedFollower
+
+    if not 1 <= args.sessions <= 100:
+        raise UsageError(f"tchi-web train: --sessions must be 1-100, got {args.sessions}")
+    if not (0 <= args.gain <= 300):
+        raise UsageError(f"tchi-web train: --gain must be 0-300 N/m, got {args.gain:g}")
+    if not 0 <= args.fade <= 20:
+        raise UsageError(f"tchi-web train: --fade must be 0-20 sessions, got {args.fade}")
+    if args.seconds is not None and not args.seconds > 0.5:
+        raise UsageError(f"tchi-web train: --seconds must be over 0.5 s, got {args.seconds:g}")
+    options = _student_options(args.simulate_student, follow=True)
+    unused = sorted(set(options) - {"error", "lag", "seed", "name"})
+    if unused:
+        raise UsageError(
+            f"tchi-web train: --follow takes error=, lag=, seed=, name=, not {unused[0]}="
+        )
+    values: dict[str, Any] = {}
+    for key, field_name, kind in (
+        ("error", "error_m", float),
+        ("lag", "lag_s", float),
+        ("seed", "seed", int),
+    ):
+        if key in options:
+            try:
+                values[field_name] = kind(options[key])
+            except ValueError:
+                raise UsageError(
+                    f"tchi-web train: --simulate-student: {key}={options[key]} is not a number"
+                ) from None
+    try:
+        follower = SimulatedFollower(**values)
+    except ParameterError as exc:
+        raise UsageError(f"tchi-web train: --simulate-student: {exc}") from None
+    return follower, options.get("name", f"simulated follower error={follower.error_m:g} m")
+
+
+def _reference(args: argparse.Namespace, case, store) -> tuple[str, list]:
+    """The case's reference (its recording, and each finger's `Trace`): the store's, or a
+    zero-noise simulated expert's exam of the whole back, recorded and marked as it."""
+    from pathlib import Path
+
+    from tchi_web.devices.recording import read_recording, recordings_dir, write_steps
+    from tchi_web.training.exam import ExamSession
+    from tchi_web.training.student import SimulatedStudent
+    from tchi_web.training.technique import Trace
+
+    assert case.path is not None
+    name = Path(case.path).name
+    row = store.reference_of(name)
+    if row is None:
+        exam = ExamSession(case.scene(), case, student="simulated expert", keep_steps=True)
+        SimulatedStudent(weber=0.2, exam_noise=0.0, coverage=1.0).examine(exam)
+        assert exam.steps is not None
+        folder = Path(args.recordings) if args.recordings else recordings_dir()
+        folder.mkdir(parents=True, exist_ok=True)
+        path = write_steps(folder / f"expert-{Path(name).stem}.tchi", exam.scene, *exam.steps)
+        recording = read_recording(path)
+        store.set_reference(
+            name,
+            str(path.resolve()),
+            fingers=tuple(d["name"] for d in recording.devices),
+            duration_s=recording.duration_s,
+            marked_by="simulated expert",
+        )
+        row = store.reference_of(name)
+        assert row is not None
+    recording = read_recording(row.recording)
+    traces = [Trace.from_rows(recording.finger(k).data) for k in range(len(recording.devices))]
+    return row.recording, traces
+
+
+def _follow_once(scene, follower, references, sites, gain, store, name, case_name):
+    """One simulated follow session at ``gain`` (N/m), stored: its figures, and the share of
+    the follower's error the guidance took away (what it learns from)."""
+    import time
+
+    import numpy as np
+
+    from tchi_web.devices.guidance import Guide
+    from tchi_web.devices.simulated import simulate_following
+    from tchi_web.training.technique import FollowResult, Trace, compare_fingers, technique
+
+    runs, traces = [], []
+    for view, tr in zip(scene.views(), references, strict=True):
+        t = tr.t - tr.t[0]
+        guide = Guide(t, tr.position, gain_n_per_m=gain, damping_ns_per_m=2.0 if gain else 0)
+        runs.append(simulate_following(view, guide, follower.intent(t, tr.position)))
+        traces.append(Trace.from_steps(runs[-1].steps, view.device_names[0]))
+    asked = sum(r.guide.asked_ns for r in runs)
+    share = sum(r.guide.rendered_ns for r in runs) / asked if asked > 0 else None
+    comparison = compare_fingers(traces, references, sites)
+    store.add_follow(
+        FollowResult(
+            student=name,
+            case_name=case_name,
+            started=time.time(),
+            duration_s=max(tr.duration_s for tr in traces),
+            gain_n_per_m=gain,
+            pace="expert",
+            guidance_share=share,
+            technique=technique(traces, sites).figures(),
+            comparison=comparison,
+        )
+    )
+    row = {
+        "gain_n_per_m": gain,
+        "guidance_share": share,
+        "ghost_distance_m": float(np.mean([r.distance_m() for r in runs])),
+        "error_m": follower.error_m,
+        "lag_s": follower.lag_s,
+        **{key: comparison[key] for key in ("coverage", "force_error_rms_n",
+           "force_error_relative", "peak_ratio", "order_tau")},
+    }  # fmt: skip
+    return row, float(np.mean([r.corrected_share() for r in runs]))
+
+
+def _follow(args: argparse.Namespace, case, store) -> int:
+    """``--sessions`` simulated follow sessions of ``case``'s reference, stored."""
+    from pathlib import Path
+
+    from tchi_web.training.exam import UNITS, unit_name
+    from tchi_web.training.technique import faded_gain
+
+    follower, name = _follower(args)
+    where, references = _reference(args, case, store)
+    case_name = Path(case.path).name
+    scene = case.scene()
+    anatomy = scene.anatomy
+    assert anatomy is not None
+    sites = {unit_name(u): anatomy.segment_point(*u)[0] for u in UNITS}
+    cut = [tr.until(args.seconds) if args.seconds is not None else tr for tr in references]
+    done = len(store.follows_of(name, case_name))
+    rows = []
+    for k in range(args.sessions):
+        gain = faded_gain(args.gain, done + k, args.fade)
+        row, corrected = _follow_once(scene, follower, cut, sites, gain, store, name, case_name)
+        rows.append({"session": done + k + 1, **row})
+        follower = follower.learnt(corrected)
+    out = {"student": name, "case": case_name, "reference": where, "store": store.url,
+           "sessions": rows}  # fmt: skip
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"{name} follows {case_name} ({where}):")
+    for r in rows:
+        share = "-" if r["guidance_share"] is None else f"{r['guidance_share']:.0%}"
+        print(
+            f"session {r['session']:2d}  guidance {r['gain_n_per_m']:5.0f} N/m ({share} rendered)"
+            f"  mean distance to the ghost {1000 * r['ghost_distance_m']:5.1f} mm  coverage "
+            f"{_pct(r['coverage'])}  force error {_pct(r['force_error_relative'])} of the "
+            f"expert's peak (RMS after warping)"
+        )
+    print(f"stored in {store.url} as {name!r}")
+    return 0
 
 
 def _print(out: dict, course, store, name: str) -> None:

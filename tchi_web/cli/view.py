@@ -18,6 +18,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("files", nargs="*", help="recordings (.tchi): one to view, a second to compare")
     server_arguments(p, 8081, mode=False)
     p.add_argument("--recordings", default=None, help="folder of recordings to browse")
+    p.add_argument(
+        "--store",
+        default=None,
+        help="results store URL where an instructor marks a recording as a case's reference "
+        "(default: SQLite in the user's data directory)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
             port=args.port,
             instructor_token=args.instructor_token,
             lighting=args.lighting,
+            store=args.store,
         ),
     )
     for path in viewer.paths:

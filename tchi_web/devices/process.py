@@ -142,6 +142,10 @@ STATE_DTYPE = np.dtype(
         ("peak_near_n", "<f8", (POINTS,)),
         ("over", "<u4", (POINTS,)),
         ("force_hist", "<u4", (FORCE_BINS,)),
+        ("impulse_near_ns", "<f8", (POINTS,)),
+        ("near_s", "<f8"),
+        ("pressed_in_m", "<f8"),
+        ("pressing_in_s", "<f8"),
         ("guided", "u1"),
         ("ghost", "<f8", (3,)),
         ("guide_clock_s", "<f8"),
@@ -575,7 +579,7 @@ class _ChildSide:
         self.group, self.metrics, self.shared = group, metrics, shared
         self.commands, self.replies, self.watch = commands, replies, watch
         self.objects = ["", *(o.name for o in group.scene.objects)]
-        self._points = np.zeros((5, POINTS))  # touched, pressed, first, peak near, over
+        self._points = np.zeros((6, POINTS))  # touched, pressed, first, peak near, over, impulse
         self.reported = ""  # the recording's failure last told to the parent
 
     def after_tick(self, group: ServoGroup) -> None:
@@ -630,7 +634,7 @@ class _ChildSide:
         rows, n = self._points, len(m.touched)
         rows[:, n:] = 0.0
         rows[0, :n], rows[1, :n], rows[2, :n] = m.touched, m.pressed, m.first
-        rows[3, :n], rows[4, :n] = m.peak_near, m.over
+        rows[3, :n], rows[4, :n], rows[5, :n] = m.peak_near, m.over, m.impulse_near
         return (
             *tick_values(tick, self.objects, k, self.group.clearance[k]),
             tick.gain,
@@ -646,8 +650,12 @@ class _ChildSide:
             m.peak_n,
             m.impulse_ns,
             m.contact_s,
-            *rows,
+            *rows[:5],
             m.force_hist,
+            rows[5],
+            m.near_s,
+            m.pressed_in_m,
+            m.pressing_in_s,
             *_guide_values(loop.guide),
         )
 
@@ -1026,4 +1034,8 @@ class DeviceLink:
             peak_near=r["peak_near_n"],
             over=r["over"],
             force_hist=r["force_hist"],
+            impulse_near=r["impulse_near_ns"],
+            near_s=r["near_s"],
+            pressed_in_m=r["pressed_in_m"],
+            pressing_in_s=r["pressing_in_s"],
         )

@@ -825,17 +825,26 @@ def read_notes(path: str | Path) -> list[dict]:
     return sorted(notes, key=lambda n: n["t"])
 
 
-def write_steps(path: str | Path, scene: Scene, steps: Sequence[HapticStep], **meta) -> Path:
-    """A recording of one device's rendered ticks (``steps``, as a pipeline without a servo
-    loop gives them: a simulated exam's, say), the cable lengths from the tick's fingertip,
-    readable as any other (`read_recording`); ``meta``: more header entries."""
-    slot = scene.devices[0]
-    header = scene_meta(scene, devices=[slot], mode="force", **meta)
+def write_steps(path: str | Path, scene: Scene, *fingers: Sequence[HapticStep], **meta) -> Path:
+    """A recording of rendered ticks, as a pipeline without a servo loop gives them (a
+    simulated exam's, say): ``fingers`` holds each of the scene's first devices' steps, in its
+    order; the cable lengths come from each tick's fingertip. A finger with fewer ticks than
+    another holds its last one (a finger done waits where it ended). Readable as any other
+    (`read_recording`); ``meta``: more header entries."""
+    slots = list(scene.devices[: len(fingers)])
+    if not fingers or len(slots) != len(fingers) or not all(fingers):
+        raise RecordingError(
+            f"write_steps needs steps for 1 to {len(scene.devices)} device(s), each with a "
+            f"tick, got {len(fingers)}"
+        )
+    header = scene_meta(scene, devices=slots, mode="force", **meta)
     recorder = Recorder(path, objects=[o.name for o in scene.objects], meta=header)
-    for step in steps:
-        device_point = slot.placement.to_device(np.asarray(step.position))
-        lengths = inverse_kinematics(slot.geometry, device_point)
-        lengths_m = (float(lengths[0]), float(lengths[1]), float(lengths[2]))
-        recorder.append(TickState(step=step, lengths=lengths_m))
+    for i in range(max(len(f) for f in fingers)):
+        for k, (slot, steps) in enumerate(zip(slots, fingers, strict=True)):
+            step = steps[min(i, len(steps) - 1)]
+            device_point = slot.placement.to_device(np.asarray(step.position))
+            lengths = inverse_kinematics(slot.geometry, device_point)
+            lengths_m = (float(lengths[0]), float(lengths[1]), float(lengths[2]))
+            recorder.append(TickState(step=step, lengths=lengths_m), device=k)
     recorder.close()
     return Path(path)

@@ -7,6 +7,11 @@ encoders. `SimulatedDevice` is a `HapticDevice` over it.
 
 Its URI is ``sim`` (options ``?script=hold|push|palpate&speed=M_PER_S``), registered by
 `tchi_web.devices.registry`.
+
+`simulate_following` runs a simulated student following an expert's ghost through the servo
+loop on the simulated device: the student's hand aims at where it means to go (the expert's
+path, late and off by the student's error: ``intent``), the guidance pulls towards the ghost,
+and every tick's force goes through the feasibility filter as on the real device.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -27,24 +33,32 @@ from tchi_web.core import (
 )
 from tchi_web.core.model import pose_frame
 from tchi_web.devices.device import DeviceSample, DeviceStatus, HapticDevice, tchi_specs
+from tchi_web.devices.guidance import Guide
 from tchi_web.devices.protocol import Fault, Status
+from tchi_web.devices.servo import STAGES, ServoLoop
 from tchi_web.devices.uri import DeviceError, DeviceURI
-from tchi_web.haptics.scene import Scene
+from tchi_web.haptics.scene import HapticStep, Scene
 from tchi_web.haptics.trajectory import finger_palpation
 
 __all__ = [
     "SCRIPTS",
     "FingerPhysics",
+    "FollowingRun",
     "SimulatedDevice",
     "check_simulated",
     "open_simulated",
     "scene_physics",
     "scene_target",
     "scripted_target",
+    "simulate_following",
 ]
 
 SCRIPTS = ("hold", "push", "palpate")
 """What the simulated user does: hold still, the paper's Figure 7 push, palpate the back."""
+HAND_N_PER_M = 600.0
+"""A palpating hand's stiffness about where it aims, N/m (firm: it presses 2 N within 4 mm)."""
+FINGER_MASS_KG = 0.15
+"""The simulated finger's mass (`FingerPhysics`), kg."""
 
 
 def scripted_target(
@@ -110,7 +124,7 @@ class FingerPhysics:
         start: VecLike,
         target: Callable[[float], Vec3],
         *,
-        finger_mass: float = 0.15,
+        finger_mass: float = FINGER_MASS_KG,
         finger_stiffness: float = 300.0,
         finger_damping: float = 8.0,
         friction_n: float = 0.03,
@@ -326,3 +340,79 @@ def open_simulated(uri: DeviceURI, scene: Scene, rate_hz: float) -> HapticDevice
     script = uri.options.get("script", "hold")
     physics = scene_physics(scene, script, speed=uri.number("speed", 0.05, "m/s"), rate_hz=rate_hz)
     return SimulatedDevice(scene.geometry, scene.hardware, scene.limits, physics, rate_hz)
+
+
+@dataclass(frozen=True)
+class FollowingRun:
+    """What `simulate_following` gives: every tick's rendered step (in the world), the ghost
+    and the hand's aim at each tick, (N, 3) m, and the guide (its impulses asked and rendered)."""
+
+    steps: list[HapticStep]
+    ghost: np.ndarray
+    aim: np.ndarray
+    guide: Guide
+    hand_n_per_m: float
+
+    def distance_m(self) -> float:
+        """The mean distance from the fingertip to the ghost over the run, m."""
+        x = np.array([s.position for s in self.steps])
+        return float(np.mean(np.linalg.norm(x - self.ghost, axis=1)))
+
+    def corrected_share(self) -> float:
+        """The share of the student's own error the guidance took away, as rendered: two
+        springs on the finger, the hand's towards its aim and the guidance's towards the ghost,
+        hold it k_g / (k_g + k_hand) of the way to the ghost, times the share of the guidance's
+        impulse the cables rendered (0 without guidance)."""
+        k = self.guide.gain_n_per_m
+        share = self.guide.share
+        if k <= 0 or share is None:
+            return 0.0
+        return k / (k + self.hand_n_per_m) * share
+
+
+def simulate_following(
+    scene: Scene,
+    guide: Guide,
+    intent: Callable[[float], Vec3],
+    *,
+    hand_n_per_m: float = HAND_N_PER_M,
+    tick_s: float = 1e-3,
+) -> FollowingRun:
+    """A simulated student follows ``guide``'s ghost on the simulated device of ``scene`` (its
+    first device), through the servo loop, until the ghost reaches the end of the path.
+
+    Args:
+        intent: t (s from the start) -> where the student's hand aims, m (its own idea of the
+            expert's path); the hand is a spring of ``hand_n_per_m`` (N/m) towards it, damped
+            at 0.7 of critical with the finger's mass.
+        guide: the ghost and the guidance pull (`Guide`; gain 0: the ghost only).
+        tick_s: the servo period, s.
+    """
+    start = intent(0.0)
+    physics = FingerPhysics(
+        scene.geometry,
+        scene.hardware,
+        scene.limits,
+        start,
+        intent,
+        finger_stiffness=hand_n_per_m,
+        finger_damping=1.4 * math.sqrt(hand_n_per_m * FINGER_MASS_KG),
+    )
+    device = SimulatedDevice(scene.geometry, scene.hardware, scene.limits, physics)
+    loop = ServoLoop(device, scene, realtime=False, ramp_s=0.05)
+    loop.pipeline.reset(start)
+    loop.device.open()
+    loop.set_guide(guide)
+    stage = dict.fromkeys(STAGES, 0.0)
+    steps, ghost, aim = [], [], []
+    n = math.ceil(guide.duration_s / tick_s) + 1
+    for i in range(n):
+        t = i * tick_s
+        loop.tick(t, stage)
+        if loop.state is None:
+            continue
+        steps.append(loop.state.step)
+        ghost.append(guide.last_ghost)
+        aim.append(intent(t))
+    loop.device.close()
+    return FollowingRun(steps, np.array(ghost), np.array(aim), guide, hand_n_per_m)

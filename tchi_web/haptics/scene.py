@@ -433,6 +433,8 @@ FORCE_BIN_N = 0.25
 """The force histogram's bin, N (`ContactTotals.force_hist`)."""
 FORCE_BINS = 64
 """Its bins: 0 to 16 N, the last one taking every force above."""
+PRESSING_IN_M_S = 1e-4
+"""The finger presses in while the penetration grows faster than this, m/s."""
 
 
 @dataclass(frozen=True)
@@ -442,7 +444,9 @@ class ContactTotals:
     the points it reached): time in contact near it (s), time pressing it with at least the
     press force (s), when it was first so pressed (s after the start), the peak force near it
     (N) and how many presses went above its threshold (a tender point's); and the time in
-    contact per `FORCE_BIN_N` of force (ticks, `force_hist`)."""
+    contact per `FORCE_BIN_N` of force (ticks, `force_hist`); the impulse near each point
+    (N·s, `impulse_near`), the time in contact near any point (s, `near_s`), and the depth the
+    finger pressed in over the time it did (m and s: `press_speed_m_s`)."""
 
     path_m: float
     peak_n: float
@@ -454,6 +458,21 @@ class ContactTotals:
     peak_near: dict[str, float] = field(default_factory=dict)
     over: dict[str, int] = field(default_factory=dict)
     force_hist: tuple[int, ...] = ()
+    impulse_near: dict[str, float] = field(default_factory=dict)
+    near_s: float = 0.0
+    pressed_in_m: float = 0.0
+    pressing_in_s: float = 0.0
+
+    @property
+    def press_speed_m_s(self) -> float | None:
+        """The mean speed the finger pressed in: the depth gained over the time it grew, m/s
+        (None if it never did)."""
+        return self.pressed_in_m / self.pressing_in_s if self.pressing_in_s > 0 else None
+
+    def mean_force_near_n(self, name: str) -> float | None:
+        """The mean force while in contact near point ``name``, N (None if never there)."""
+        t = self.touched.get(name, 0.0)
+        return self.impulse_near.get(name, 0.0) / t if t > 0 else None
 
     @classmethod
     def combined(cls, each: Sequence[ContactTotals]) -> ContactTotals:
@@ -488,6 +507,10 @@ class ContactTotals:
             force_hist=tuple(
                 sum(m.force_hist[k] for m in each if k < len(m.force_hist)) for k in range(bins)
             ),
+            impulse_near=merged("impulse_near", added),
+            near_s=sum(m.near_s for m in each),
+            pressed_in_m=sum(m.pressed_in_m for m in each),
+            pressing_in_s=sum(m.pressing_in_s for m in each),
         )
 
     def median_force_n(self) -> float | None:
@@ -516,7 +539,10 @@ class ContactMetrics:
     sides) the time in contact within ``radius_m`` of it, the time pressing it with at least
     ``press_n``, when that first happened, the peak force near it and the presses above its
     ``thresholds`` (a tender point's; a press ends when the force near it falls below
-    `RELEASE_SHARE` of it or the finger leaves the skin, so that a trembling press counts once).
+    `RELEASE_SHARE` of it or the finger leaves the skin, so that a trembling press counts once),
+    the impulse near it; the time in contact near any point, and the depth gained and the time
+    taken over the ticks the penetration grew (faster than `PRESSING_IN_M_S`; from the second
+    tick in contact on: the first crossed the skin at an unknown moment).
 
     The servo loop feeds one from every tick (`tchi_web.devices.servo.ServoLoop.observers`);
     a training session without a loop feeds its own. `reset` starts again (a new trial).
@@ -562,6 +588,11 @@ class ContactMetrics:
         self.peak_near = [0.0] * n  # N, per point
         self.over = [0] * n  # presses, per point
         self.force_hist = [0] * FORCE_BINS
+        self.impulse_near = [0.0] * n  # N·s, per point
+        self.near_s = 0.0
+        self.pressed_in_m = 0.0
+        self.pressing_in_s = 0.0
+        self._depth: float | None = None  # m, the last tick's penetration (None: off the skin)
         self._above = [False] * n
         self._last: tuple[float, Vec3] | None = None
         self._t0: float | None = None
@@ -581,9 +612,16 @@ class ContactMetrics:
         x0 = last[1]
         self.path_m += math.sqrt((x[0] - x0[0]) ** 2 + (x[1] - x0[1]) ** 2 + (x[2] - x0[2]) ** 2)
         if not step.in_contact:
+            self._depth = None
             if any(self._above):
                 self._above = [False] * len(self._above)
             return
+        if self._depth is not None:  # the tick that reaches the skin crossed it unseen
+            gained = step.depth - self._depth
+            if gained > PRESSING_IN_M_S * dt:
+                self.pressed_in_m += gained
+                self.pressing_in_s += dt
+        self._depth = step.depth
         r = step.rendered
         f = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
         self.peak_n = max(self.peak_n, f)
@@ -592,13 +630,16 @@ class ContactMetrics:
         self.force_hist[min(int(f / FORCE_BIN_N), FORCE_BINS - 1)] += 1
         px, py, pz = step.proxy
         r2 = self._r2
+        near = False
         for i, (sx, sy, sz) in enumerate(self._points):
             d2 = (sx - px) ** 2
             if d2 < r2:
                 d2 += (sy - py) ** 2 + (sz - pz) ** 2
             if d2 >= r2:
                 continue
+            near = True
             self.touched[i] += dt
+            self.impulse_near[i] += f * dt
             if f >= self.press_n:
                 self.pressed[i] += dt
                 if self.first[i] != self.first[i]:  # NaN: the first press
@@ -611,6 +652,8 @@ class ContactMetrics:
                 self._above[i] = True
             elif f < RELEASE_SHARE * threshold:
                 self._above[i] = False
+        if near:
+            self.near_s += dt
 
     def totals(self) -> ContactTotals:
         """What has been accumulated since the last `reset`."""
@@ -626,6 +669,10 @@ class ContactMetrics:
             peak_near=self.peak_near,
             over=self.over,
             force_hist=self.force_hist,
+            impulse_near=self.impulse_near,
+            near_s=self.near_s,
+            pressed_in_m=self.pressed_in_m,
+            pressing_in_s=self.pressing_in_s,
         )
 
 
@@ -642,6 +689,10 @@ def contact_totals(
     peak_near: Sequence[float] = (),
     over: Sequence[int] = (),
     force_hist: Sequence[int] = (),
+    impulse_near: Sequence[float] = (),
+    near_s: float = 0.0,
+    pressed_in_m: float = 0.0,
+    pressing_in_s: float = 0.0,
 ) -> ContactTotals:
     """`ContactTotals` from accumulated sums (those of `ContactMetrics`, or a servo process's
     published copy of them); a point's entries are kept only where it was reached."""
@@ -664,6 +715,10 @@ def contact_totals(
         peak_near=named(peak_near),
         over={n: int(v) for n, v in zip(names, over, strict=False) if v > 0},
         force_hist=tuple(int(v) for v in force_hist),
+        impulse_near=named(impulse_near, 6),
+        near_s=float(near_s),
+        pressed_in_m=float(pressed_in_m),
+        pressing_in_s=float(pressing_in_s),
     )
 
 

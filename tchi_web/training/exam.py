@@ -33,7 +33,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -47,6 +47,7 @@ from tchi_web.haptics.scene import (
     Scene,
 )
 from tchi_web.training.cases import Case
+from tchi_web.training.technique import Technique, comparison_text, technique_text
 
 __all__ = [
     "EXAM_KINDS",
@@ -219,8 +220,11 @@ def _systematic(order: list[str]) -> float | None:
 
 @dataclass(frozen=True, kw_only=True)
 class ExamResult:
-    """A submitted exam: who, which case, what was marked, what the case had, the score and
-    (with a store) its row's id."""
+    """A submitted exam: who, which case, what was marked, what the case had, the score,
+    (with a store) its row's id, the fingers' technique over the segment-sides
+    (`tchi_web.training.technique.Technique.figures`) and, where the case has a reference and
+    the exam was recorded, the comparison with it (`Comparison.figures`, with ``reference``:
+    the reference's recording)."""
 
     student: str
     case: str
@@ -231,6 +235,8 @@ class ExamResult:
     findings: tuple[Finding, ...]
     score: ExamScore
     exam_id: int | None = None
+    technique: dict[str, Any] = field(default_factory=dict)
+    comparison: dict[str, Any] = field(default_factory=dict)
 
     @property
     def feedback(self) -> str:
@@ -246,6 +252,9 @@ class ExamResult:
         lines += [f"Found: {f.describe()}." for f in s.found]
         lines += [f"Missed: {f.describe()}." for f in s.missed]
         lines += [f"No finding at {m.segment} {m.side} ({m.kind} marked)." for m in s.false_marks]
+        lines.append(technique_text(self.technique))
+        if self.comparison:
+            lines.append(comparison_text(self.comparison))
         return "  \n".join(lines)
 
 
@@ -380,6 +389,7 @@ class ExamSession:
             marks=tuple(marks),
             findings=self.case.findings,
             score=score,
+            technique=Technique.from_totals([did]).figures(),
         )
         if self.store is not None:
             result = self.store.add_exam(result)

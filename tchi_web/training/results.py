@@ -7,7 +7,7 @@ These records are what `tchi_web.training.session.TrainingSession` produces and 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from tchi_web.haptics.scene import TOUCH_RADIUS_M
 
@@ -33,6 +33,9 @@ class TrialResult:
         fingers: each finger's own figures (one per device of the scene): name ->
             {"path_m", "peak_force_n", "mean_force_n", "touched"}; the fields above are theirs
             together. Empty in a store's trial written before fingers were kept.
+        technique: the fingers' technique over the trial's sites, together
+            (`tchi_web.training.technique.Technique.figures`); empty in a store's trial written
+            before it was kept.
     """
 
     number: int
@@ -47,6 +50,7 @@ class TrialResult:
     mean_force_n: float
     touched: dict[str, float] = field(default_factory=dict)
     fingers: dict[str, dict] = field(default_factory=dict)
+    technique: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, kw_only=True)

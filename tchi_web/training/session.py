@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -48,6 +48,7 @@ from tchi_web.training.results import (
     SessionResult,
     TrialResult,
 )
+from tchi_web.training.technique import Technique, technique_text
 
 if TYPE_CHECKING:
     from tchi_web.training.store import Store
@@ -98,18 +99,33 @@ class Feedback:
     elapsed_s: float
     reveal: bool
     finished: bool
+    technique: dict = field(default_factory=dict)
 
     @property
     def message(self) -> str:
         """What the student is told."""
         if not self.reveal:
             return "Answer recorded."
+        how = technique_text(self.technique)
         if self.correct:
-            return f"Correct: the region was at {self.true_site} ({self.difference:.0%} stiffer)."
+            return (
+                f"Correct: the region was at {self.true_site} ({self.difference:.0%} stiffer). "
+                f"{how}"
+            )
         return (
             f"Not {self.answer}: the region was at {self.true_site} ({self.difference:.0%} "
-            "stiffer)."
+            f"stiffer). {how}"
         )
+
+
+def _finger_row(m: ContactTotals) -> dict:
+    """One finger's figures in a trial (`TrialResult.fingers`)."""
+    return {
+        "path_m": m.path_m,
+        "peak_force_n": m.peak_n,
+        "mean_force_n": m.mean_force_n,
+        "touched": m.touched,
+    }
 
 
 class TrainingSession:
@@ -273,15 +289,8 @@ class TrainingSession:
             peak_force_n=did.peak_n,
             mean_force_n=did.mean_force_n,
             touched=did.touched,
-            fingers={
-                name: {
-                    "path_m": m.path_m,
-                    "peak_force_n": m.peak_n,
-                    "mean_force_n": m.mean_force_n,
-                    "touched": m.touched,
-                }
-                for name, m in zip(self.fingers, each, strict=True)
-            },
+            fingers={name: _finger_row(m) for name, m in zip(self.fingers, each, strict=True)},
+            technique=Technique.from_totals(each).figures(),
         )
         self.results.append(result)
         if self.procedure is not None:
@@ -297,6 +306,7 @@ class TrainingSession:
             elapsed_s=float(elapsed_s),
             reveal=self.kind != "test",
             finished=self.finished,
+            technique=result.technique,
         )
 
     def estimate(self) -> Estimate | None:

@@ -1,5 +1,5 @@
-"""The results store: students, sessions and trials, and diagnostic exams, in SQLite (default)
-or PostgreSQL.
+"""The results store: students, sessions and trials, diagnostic exams, cases' expert references
+and follow sessions, in SQLite (default) or PostgreSQL.
 
 `open_store(url)` opens (and creates or migrates) a store: None means one SQLite file in the
 user's data directory (`default_url`), in WAL mode so that readers never block the writer; any
@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import sqlalchemy as sa
 import sqlalchemy.event
@@ -32,6 +33,7 @@ from tchi_web.core import TchiError
 from tchi_web.haptics.findings import Finding
 from tchi_web.training.exam import ExamResult, Mark
 from tchi_web.training.results import SessionResult, TrialResult
+from tchi_web.training.technique import FollowResult
 
 __all__ = [
     "MIGRATIONS",
@@ -42,11 +44,14 @@ __all__ = [
     "Store",
     "StoreError",
     "StudentRow",
+    "TechniqueRow",
     "default_url",
     "open_store",
 ]
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
+TECHNIQUE_KEYS = ("force_p50_n", "press_speed_m_s", "near_sites_share")
+"""The technique figures kept over time (`TechniqueRow`)."""
 """The schema this code writes; `MIGRATIONS` bring older stores to it."""
 
 
@@ -65,10 +70,23 @@ def _add_references(conn: Connection) -> None:
     case_references.create(conn, checkfirst=True)
 
 
+def _add_technique(conn: Connection) -> None:
+    """Version 5: each trial's and exam's technique, an exam's comparison with its case's
+    reference (JSON, "{}" before), and the follow sessions (the ``follows`` table). The exams
+    table may be new already (made by version 3's step, with these columns)."""
+    for table, column in (("trials", "technique"), ("exams", "technique"), ("exams", "comparison")):
+        if column not in {c["name"] for c in sa.inspect(conn).get_columns(table)}:
+            conn.execute(
+                sa.text(f"ALTER TABLE {table} ADD COLUMN {column} TEXT NOT NULL DEFAULT '{{}}'")
+            )
+    follows.create(conn, checkfirst=True)
+
+
 MIGRATIONS: dict[int, Callable[[Connection], None]] = {
     2: _add_fingers,
     3: _add_exams,
     4: _add_references,
+    5: _add_technique,
 }
 """version -> the step that takes a store from version - 1 to it."""
 
@@ -124,6 +142,7 @@ trials = sa.Table(
     sa.Column("touched", sa.Text, nullable=False),
     sa.Column("fingers", sa.Text, nullable=False, server_default="{}"),
     sa.Column("started", sa.Float, nullable=False),
+    sa.Column("technique", sa.Text, nullable=False, server_default="{}"),
     sa.UniqueConstraint("session_id", "number"),
 )
 exams = sa.Table(
@@ -152,6 +171,23 @@ exams = sa.Table(
     sa.Column("marks", sa.Text, nullable=False),
     sa.Column("confusion", sa.Text, nullable=False),
     sa.Column("search_order", sa.Text, nullable=False),
+    sa.Column("technique", sa.Text, nullable=False, server_default="{}"),
+    sa.Column("comparison", sa.Text, nullable=False, server_default="{}"),
+)
+follows = sa.Table(
+    "follows",
+    metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("student_id", sa.Integer, sa.ForeignKey("students.id"), nullable=False, index=True),
+    sa.Column("case_name", sa.String(400), nullable=False),
+    sa.Column("station", sa.String(200), nullable=False),
+    sa.Column("started", sa.Float, nullable=False),
+    sa.Column("duration_s", sa.Float, nullable=False),
+    sa.Column("gain_n_per_m", sa.Float, nullable=False),
+    sa.Column("pace", sa.String(16), nullable=False),
+    sa.Column("guidance_share", sa.Float),
+    sa.Column("technique", sa.Text, nullable=False),
+    sa.Column("comparison", sa.Text, nullable=False),
 )
 case_references = sa.Table(
     "case_references",
@@ -234,6 +270,8 @@ class ExamRow:
     findings: tuple[Finding, ...]
     marks: tuple[Mark, ...]
     missed: tuple[Finding, ...]
+    technique: dict[str, Any] = dataclasses.field(default_factory=dict)
+    comparison: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -248,6 +286,32 @@ class ReferenceRow:
     marked_by: str
     station: str
     created: float
+
+
+@dataclass(frozen=True)
+class TechniqueRow:
+    """One session's technique, for the figures over time: whose, what (a compliance
+    session's kind, "exam" or "follow"), when (s since the epoch); the median press force (N)
+    and the mean pressing speed (m/s) and near-site share (0..1) (a compliance session: the
+    median over its trials); against a reference (an exam or a follow session, None otherwise):
+    the coverage of the expert's points and the force error relative to the expert's peak."""
+
+    student: str
+    what: str
+    started: float
+    force_p50_n: float | None
+    press_speed_m_s: float | None
+    near_sites_share: float | None
+    coverage: float | None = None
+    force_error_relative: float | None = None
+
+
+def _median(values: list) -> float | None:
+    known = sorted(v for v in values if v is not None)
+    if not known:
+        return None
+    mid = len(known) // 2
+    return known[mid] if len(known) % 2 else 0.5 * (known[mid - 1] + known[mid])
 
 
 class Store:
@@ -312,6 +376,7 @@ class Store:
                     touched=json.dumps(trial.touched, sort_keys=True),
                     fingers=json.dumps(trial.fingers, sort_keys=True),
                     started=trial.started,
+                    technique=json.dumps(trial.technique, sort_keys=True),
                 )
             )
 
@@ -361,9 +426,56 @@ class Store:
                     marks=json.dumps([dataclasses.asdict(m) for m in result.marks]),
                     confusion=json.dumps(s.confusion, sort_keys=True),
                     search_order=json.dumps(s.order),
+                    technique=json.dumps(result.technique, sort_keys=True),
+                    comparison=json.dumps(result.comparison, sort_keys=True),
                 )
             )
             return dataclasses.replace(result, exam_id=int(row.inserted_primary_key[0]))  # type: ignore[index]
+
+    def set_comparison(self, exam_id: int, comparison: dict[str, Any]) -> None:
+        """Keep an exam's comparison with its case's reference (`Comparison.figures`)."""
+        with self.engine.begin() as conn:
+            done = conn.execute(
+                exams.update()
+                .where(exams.c.id == exam_id)
+                .values(comparison=json.dumps(comparison, sort_keys=True))
+            )
+            if done.rowcount == 0:
+                raise StoreError(f"no exam {exam_id} in the store")
+
+    def add_follow(self, result: FollowResult) -> None:
+        """Write one follow session (committed at once)."""
+        with self.engine.begin() as conn:
+            conn.execute(
+                follows.insert().values(
+                    student_id=self.student_id(result.student, conn),
+                    case_name=result.case_name,
+                    station=self.station,
+                    started=result.started,
+                    duration_s=result.duration_s,
+                    gain_n_per_m=result.gain_n_per_m,
+                    pace=result.pace,
+                    guidance_share=result.guidance_share,
+                    technique=json.dumps(result.technique, sort_keys=True),
+                    comparison=json.dumps(result.comparison, sort_keys=True),
+                )
+            )
+
+    def follows_of(
+        self, student: str | None = None, case_name: str | None = None
+    ) -> list[FollowResult]:
+        """The stored follow sessions (of one student, of one case, or all), oldest first."""
+        query = (
+            sa.select(students.c.name.label("student"), follows)
+            .join(students, students.c.id == follows.c.student_id)
+            .order_by(follows.c.started, follows.c.id)
+        )
+        if student is not None:
+            query = query.where(students.c.name == student)
+        if case_name is not None:
+            query = query.where(follows.c.case_name == case_name)
+        with self.engine.connect() as conn:
+            return [_follow(row) for row in conn.execute(query).mappings()]
 
     def set_reference(
         self,
@@ -420,6 +532,7 @@ class Store:
             n = conn.execute(trials.delete().where(trials.c.session_id.in_(own))).rowcount
             conn.execute(sessions.delete().where(sessions.c.student_id == row[0]))
             conn.execute(exams.delete().where(exams.c.student_id == row[0]))
+            conn.execute(follows.delete().where(follows.c.student_id == row[0]))
             conn.execute(students.delete().where(students.c.id == row[0]))
             return int(n)
 
@@ -520,6 +633,13 @@ class Store:
         with self.engine.connect() as conn:
             return [_exam(row) for row in conn.execute(query).mappings()]
 
+    def technique_over_time(self, student: str | None = None) -> list[TechniqueRow]:
+        """Every session's technique (of one student, or all), oldest first: each compliance
+        session (the median of its trials' figures; sessions without one left out), each exam
+        and each follow session (`TechniqueRow`)."""
+        with self.engine.connect() as conn:
+            return _technique_rows(conn, student)
+
     def export_csv(self, student: str | None = None, *, what: str = "trials") -> str:
         """Every trial (``what="trials"``) or every exam (``"exams"``) of one student, or all,
         as CSV: one row each, SI units (an exam's findings, marks, confusion and search order
@@ -567,6 +687,56 @@ class Store:
         return out.getvalue()
 
 
+def _technique_rows(conn: Connection, student: str | None) -> list[TechniqueRow]:
+    """`Store.technique_over_time`'s rows."""
+    own = (lambda q: q.where(students.c.name == student)) if student else (lambda q: q)
+    trial_rows = sa.select(
+        students.c.name, sessions.c.id, sessions.c.kind, sessions.c.started,
+        trials.c.technique,
+    ).join(sessions, sessions.c.id == trials.c.session_id).join(
+        students, students.c.id == sessions.c.student_id
+    )  # fmt: skip
+    exam_rows = sa.select(
+        students.c.name, exams.c.started, exams.c.technique, exams.c.comparison
+    ).join(students, students.c.id == exams.c.student_id)
+    follow_rows = sa.select(
+        students.c.name, follows.c.started, follows.c.technique, follows.c.comparison
+    ).join(students, students.c.id == follows.c.student_id)
+    out: list[TechniqueRow] = []
+    grouped: dict[int, tuple[str, str, float, list[dict]]] = {}
+    for row in conn.execute(own(trial_rows)):
+        name, sid, kind, started, text = tuple(row)
+        figures = json.loads(text)
+        if figures:
+            grouped.setdefault(sid, (name, kind, started, []))[3].append(figures)
+    for name, kind, started, rows in grouped.values():
+        out.append(
+            TechniqueRow(
+                name,
+                kind,
+                started,
+                *(_median([r.get(k) for r in rows]) for k in TECHNIQUE_KEYS),
+            )
+        )
+    for what, query in (("exam", exam_rows), ("follow", follow_rows)):
+        for row in conn.execute(own(query)):
+            name, started, text, compared = tuple(row)
+            figures, against = json.loads(text), json.loads(compared)
+            if not figures and not against:
+                continue
+            out.append(
+                TechniqueRow(
+                    name,
+                    what,
+                    started,
+                    *(figures.get(k) for k in TECHNIQUE_KEYS),
+                    coverage=against.get("coverage"),
+                    force_error_relative=against.get("force_error_relative"),
+                )
+            )
+    return sorted(out, key=lambda r: (r.started, r.student))
+
+
 def _reference(row) -> ReferenceRow:
     return ReferenceRow(
         case_name=row["case_name"],
@@ -605,6 +775,22 @@ def _exam(row) -> ExamRow:
         findings=findings,
         marks=marks,
         missed=tuple(f for f in findings if (f.segment, f.side, f.kind) not in marked),
+        technique=json.loads(row["technique"]),
+        comparison=json.loads(row["comparison"]),
+    )
+
+
+def _follow(row) -> FollowResult:
+    return FollowResult(
+        student=row["student"],
+        case_name=row["case_name"],
+        started=row["started"],
+        duration_s=row["duration_s"],
+        gain_n_per_m=row["gain_n_per_m"],
+        pace=row["pace"],
+        guidance_share=row["guidance_share"],
+        technique=json.loads(row["technique"]),
+        comparison=json.loads(row["comparison"]),
     )
 
 
@@ -622,6 +808,7 @@ def _trial(row) -> TrialResult:
         mean_force_n=row["mean_force_n"],
         touched=json.loads(row["touched"]),
         fingers=json.loads(row["fingers"]),
+        technique=json.loads(row["technique"]),
     )
 
 

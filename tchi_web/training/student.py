@@ -38,12 +38,13 @@ fraction of σ (0 by default: the same perception either way, an assumption the 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
 
-from tchi_web.core import ParameterError
+from tchi_web.core import ParameterError, Vec3
 from tchi_web.haptics.findings import SEGMENTS, SIDES
 from tchi_web.training.adaptive import CRITERION, LAPSE, Method
 from tchi_web.training.cases import Case
@@ -489,3 +490,69 @@ def exam_once(
     start = student.clock_s
     marks = student.examine(exam)
     return exam.submit(marks, student.clock_s - start)
+
+
+WOBBLE_HZ = 0.35
+"""A simulated follower's hand sways about its aim this often, Hz."""
+
+
+@dataclass(frozen=True)
+class SimulatedFollower:
+    """A simulated student following an expert's ghost (the follow mode; a model, stated here
+    so that its figures can be read for what they are).
+
+    The student's hand aims at its own idea of the expert's path: the path ``lag_s`` late and
+    off by ``error_m`` (a fixed offset in a direction of its own, and a slow wobble of half
+    that). After a session it learns: its error and lag shrink by ``visual`` (what seeing the
+    ghost teaches) plus ``haptic`` times the share of its error the guidance took away in
+    that session (what being led teaches: none without guidance). Force-skill studies find
+    visual and haptic guidance together better than either alone; this model has that built
+    in, and the session figures measure what it does through the pipeline.
+
+    Args:
+        error_m: how far off the path the hand aims, m. lag_s: how late, s.
+        visual, haptic: the shares it learns per session (0..1).
+        seed: the direction of its offset and its wobble's phases.
+    """
+
+    error_m: float = 0.006
+    lag_s: float = 0.25
+    visual: float = 0.05
+    haptic: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("error_m", "lag_s", "visual", "haptic"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ParameterError(f"follower {name} must be >= 0, got {value}")
+        if self.visual + self.haptic > 1:
+            raise ParameterError("follower visual + haptic must be at most 1")
+
+    def intent(self, t_s: np.ndarray, points: np.ndarray) -> Callable[[float], Vec3]:
+        """Where the hand aims at t (s from the start), m, along the path ``points`` (K, 3) m
+        at ``t_s`` (K,) s."""
+        rng = np.random.default_rng(self.seed)
+        offset = rng.normal(size=3)
+        offset *= self.error_m / np.linalg.norm(offset)
+        sway = rng.normal(size=3)
+        sway *= 0.5 * self.error_m / np.linalg.norm(sway)
+        phase = float(rng.uniform(0, 2 * math.pi))
+        t0, path = float(t_s[0]), np.asarray(points, float)
+
+        def aim(t: float) -> Vec3:
+            s = t0 + max(0.0, t - self.lag_s)
+            w = math.sin(2 * math.pi * WOBBLE_HZ * t + phase)
+            return (
+                float(np.interp(s, t_s, path[:, 0])) + offset[0] + w * sway[0],
+                float(np.interp(s, t_s, path[:, 1])) + offset[1] + w * sway[1],
+                float(np.interp(s, t_s, path[:, 2])) + offset[2] + w * sway[2],
+            )
+
+        return aim
+
+    def learnt(self, corrected_share: float) -> SimulatedFollower:
+        """The student after a session in which the guidance took away ``corrected_share``
+        (0..1) of its error."""
+        keep = max(0.0, 1.0 - self.visual - self.haptic * min(max(corrected_share, 0.0), 1.0))
+        return replace(self, error_m=self.error_m * keep, lag_s=self.lag_s * keep)
