@@ -9,18 +9,25 @@ from webpage import SHOTS, app_on, input_for, open_page, unlock, wait_for
 
 from tchi_web.app.exam import FOUND_GREEN, MISSED_ORANGE
 from tchi_web.app.training import TRAINING_PANELS
-from tchi_web.devices.recording import read_notes
+from tchi_web.devices.recording import read_notes, write_steps
 from tchi_web.training import open_store
 from tchi_web.training.cases import load_case
+from tchi_web.training.exam import ExamSession
+from tchi_web.training.student import SimulatedStudent
 
 
 @pytest.fixture(scope="module")
 def exam_app(tmp_path_factory):
     url = f"sqlite:///{tmp_path_factory.mktemp('store') / 'training.db'}"
     case = load_case("08_l3_strain.toml")  # texture at L3 right, tender at L3 midline > 3.5 N
-    app = app_on(
-        "back.toml", device="sim", store=open_store(url), panels=TRAINING_PANELS, case=case
+    store = open_store(url)
+    expert = ExamSession(case.scene(), case, student="expert", keep_steps=True)
+    SimulatedStudent(weber=0.2, exam_noise=0.0).examine(expert)  # the case's reference
+    path = write_steps(
+        tmp_path_factory.mktemp("expert") / "expert.tchi", expert.scene, *expert.steps
     )
+    store.set_reference("08_l3_strain.toml", str(path), fingers=("tchi",), duration_s=17.0)
+    app = app_on("back.toml", device="sim", store=store, panels=TRAINING_PANELS, case=case)
     app.start()
     yield app
     app.stop()
@@ -98,6 +105,15 @@ def test_an_exam_in_the_browser_the_patient_reacts_marks_submission_and_reveal(b
     page.screenshot(path=str(SHOTS / "exam_feedback.png"), timeout=90000)
     (stored,) = examiner.store.exams_of("carol")
     assert stored.sensitivity == 0.5 and stored.overpressures == 1
+    # the exam's technique, and its recorded stretch against the case's reference
+    assert stored.technique["peak_force_n"] == pytest.approx(score.peak_force_n, abs=1e-4)
+    assert stored.technique["order"] == score.order
+    wait_for(lambda: examiner.result.comparison, what="the comparison with the reference")
+    (stored,) = examiner.store.exams_of("carol")
+    c = stored.comparison
+    assert c == examiner.result.comparison and c["expert_points"] == 54
+    assert c["covered"] <= 2 and 0 < c["peak_ratio"]  # she pressed one segment-side, twice
+    page.get_by_text("Against the expert: you pressed", exact=False).wait_for(timeout=60000)
     notes = [n["kind"] for n in read_notes(app.station.recording)]
     assert "reaction" in notes and notes.count("exam") == 2
     # the dashboard: the course's standards, carol's exam, not yet passed

@@ -3,6 +3,8 @@ zero-noise simulated student examining the whole back through the pipeline; its 
 replayed 30% slower, a student skipping half the back, synthetic traces with known answers, and
 ``tchi-web technique`` on real recordings."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -17,6 +19,7 @@ from tchi_web.training.technique import (
     Technique,
     Trace,
     compare,
+    faded_gain,
     technique,
 )
 
@@ -187,20 +190,23 @@ def test_a_case_s_reference_is_stored_replaced_and_marked_by_the_command(
 
 
 def test_the_viewer_compares_a_recording_with_the_expert_s(browser, expert, tmp_path):
-    from webpage import SHOTS, TOKEN, free_port, open_page, wait_for
+    from webpage import SHOTS, TOKEN, free_port, input_for, open_page, wait_for
 
     from tchi_web.app.viewer import RecordingViewer
+    from tchi_web.core import TchiError
 
     exam, reference, sites = expert
     expert_file = write_steps(tmp_path / "expert.tchi", exam.views[0], exam.steps[0])
     half = _exam(coverage=0.5, seed=3)
     student_file = write_steps(tmp_path / "student.tchi", half.views[0], half.steps[0])
+    url = f"sqlite:///{tmp_path / 'refs.db'}"
     viewer = RecordingViewer(
         [student_file, expert_file],
         recordings=tmp_path,
         port=free_port(),
         instructor_token=TOKEN,
         lighting="plain",
+        store=url,
     )
     try:
         page = open_page(browser, viewer.url)
@@ -224,5 +230,97 @@ def test_the_viewer_compares_a_recording_with_the_expert_s(browser, expert, tmp_
             what="the aligned profiles drawn",
         )
         page.screenshot(path=str(SHOTS / "viewer_technique.png"), timeout=90000)
+        # an instructor marks the shown recording as a case's reference, in the store
+        marker = page.get_by_role("button", name="Mark as the case's reference")
+        marker.click(timeout=60000)
+        page.get_by_text("Marking a reference needs the instructor token").wait_for(timeout=60000)
+        input_for(page, "Instructor token").fill(TOKEN, timeout=60000)
+        page.get_by_role("button", name="Unlock instructor actions").click(timeout=60000)
+        wait_for(lambda: player.instructor, what="the instructor role")
+        input_for(page, "Marked by").fill("Dr Expert", timeout=60000)
+        marker.click(timeout=60000)
+        page.get_by_text("is the reference of 01_t6_texture.toml now").wait_for(timeout=60000)
+        from tchi_web.training import open_store
+
+        row = open_store(url).reference_of("01_t6_texture.toml")  # the first case listed
+        assert row.recording == str(student_file.resolve()) and row.marked_by == "Dr Expert"
+        assert row.duration_s == pytest.approx(read_recording(student_file).duration_s)
+        with pytest.raises(TchiError, match="finger"):  # a two-thumb case wants two fingers
+            viewer.mark_reference(player.review, "12_two_thumbs.toml")
     finally:
         viewer.stop()
+
+
+def test_guidance_fades_linearly_over_the_sessions():
+    gains = [faded_gain(300.0, k, 5) for k in range(7)]
+    assert gains == pytest.approx([300, 240, 180, 120, 60, 0, 0])
+    assert faded_gain(120.0, 9, 0) == 120.0  # no fading
+    with pytest.raises(ValueError, match="guidance gain"):
+        faded_gain(-1.0, 0)
+
+
+def test_every_trial_keeps_its_technique_in_the_store(tmp_path):
+    from tchi_web.haptics.scene import load_scene
+    from tchi_web.training import TrainingSession, open_store
+
+    store = open_store(f"sqlite:///{tmp_path / 't.db'}")
+    session = TrainingSession(load_scene("back.toml"), student="cleo", store=store, seed=1)
+    student = SimulatedStudent(weber=0.2, seed=1)
+    for _ in range(2):
+        session.next_trial()
+        session.answer(student.palpate_and_answer(session, 0.2), 5.0)
+    stored = store.trials_of(session.session_id)
+    assert [t.technique for t in stored] == [r.technique for r in session.results]
+    for trial in stored:
+        tech = trial.technique
+        assert tech["dwell_s"] == pytest.approx(trial.touched, abs=1e-4)  # the same ticks
+        assert tech["peak_force_n"] == pytest.approx(trial.peak_force_n)
+        assert 0 < tech["force_p10_n"] <= tech["force_p50_n"] <= tech["force_p90_n"]
+        assert tech["force_p90_n"] <= trial.peak_force_n + FORCE_BIN_N / 2
+        assert 0 < tech["near_sites_share"] <= 1 and tech["press_speed_m_s"] > 0
+        # both sides of a level were pressed (the student compares left and right)
+        levels = {n.split()[0] for n in trial.touched}
+        assert set(tech["left_right_difference_n"]) <= levels
+    rows = store.technique_over_time("cleo")
+    (row,) = rows
+    medians = [np.median([t.technique[k] for t in stored]) for k in ("force_p50_n",)]
+    assert row.what == "practice" and row.force_p50_n == pytest.approx(medians[0])
+
+
+@pytest.mark.slow
+def test_a_simulated_student_with_guidance_follows_closer_over_the_sessions(cli_here, tmp_path):
+    """The zero-noise simulated expert's exam becomes the reference; a simulated student follows
+    its first 4 s over 4 sessions with guidance fading from 300 N/m, another without."""
+    url = f"sqlite:///{tmp_path / 'f.db'}"
+    common = ("--case", "06_healthy.toml", "--sessions", "4", "--seconds", "4", "--store", url,
+              "--recordings", str(tmp_path), "--json")  # fmt: skip
+    runs = {}
+    for name, gain in (("guided", "300"), ("unguided", "0")):
+        run = cli_here("train", "--follow", "--simulate-student",
+                       f"error=0.006,lag=0.1,name={name}", "--gain", gain, *common)  # fmt: skip
+        assert run.rc == 0, run.err
+        runs[name] = run.json()["sessions"]
+    guided, unguided = runs["guided"], runs["unguided"]
+    assert [r["gain_n_per_m"] for r in guided] == pytest.approx([300, 240, 180, 120])
+    distance = [r["ghost_distance_m"] for r in guided]
+    assert all(b < a for a, b in itertools.pairwise(distance))  # closer every session
+    assert guided[-1]["ghost_distance_m"] < unguided[-1]["ghost_distance_m"]
+    assert guided[-1]["coverage"] >= unguided[-1]["coverage"]
+    assert guided[0]["force_error_relative"] < unguided[0]["force_error_relative"]
+    assert all(0 < r["guidance_share"] <= 1 for r in guided)
+    assert all(r["guidance_share"] is None for r in unguided)
+    from tchi_web.training import open_store
+
+    store = open_store(url)
+    reference = store.reference_of("06_healthy.toml")
+    assert reference.marked_by == "simulated expert"
+    follows = store.follows_of("guided", "06_healthy.toml")
+    assert [f.gain_n_per_m for f in follows] == [r["gain_n_per_m"] for r in guided]
+    assert [f.comparison["coverage"] for f in follows] == [r["coverage"] for r in guided]
+    ref = Trace.from_rows(read_recording(reference.recording).finger(0).data).until(4.0)
+    expert_points = len(ref.pressed_points())
+    assert all(f.comparison["expert_points"] == expert_points for f in follows)
+    bad = cli_here("train", "--follow", "--simulate-student", "error=x", *common)
+    assert bad.rc == 2 and "error=x" in bad.err and len(bad.err.strip().splitlines()) == 1
+    bad = cli_here("train", "--follow", "--simulate-student", "weber=0.2", *common)
+    assert bad.rc == 2 and "weber=" in bad.err

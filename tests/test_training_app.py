@@ -1,6 +1,8 @@
 """Palpation training in a real browser (Debian's chromium) against a real viser server, and
 ``tchi-web train`` from the command line."""
 
+import time
+
 import numpy as np
 import pytest
 import sqlalchemy as sa
@@ -108,6 +110,20 @@ def test_the_dashboard_is_for_instructors_and_draws_the_learning_curves(browser,
         store=store,
         seed=4,
     )
+    from tchi_web.training.technique import FollowResult
+
+    def follow(student, coverage, error, p50):  # a follow session's stored figures
+        store.add_follow(FollowResult(
+            student=student, case_name="06_healthy.toml", started=time.time(), duration_s=10.0,
+            gain_n_per_m=100.0, pace="expert", guidance_share=0.5,
+            technique={"force_p50_n": p50, "press_speed_m_s": 0.05, "near_sites_share": 0.9},
+            comparison={"coverage": coverage, "force_error_relative": error},
+        ))  # fmt: skip
+
+    for coverage, error, p50 in ((0.4, 0.3, 2.0), (0.6, 0.2, 2.5), (0.9, 0.1, 3.0)):
+        follow("bob", coverage, error, p50)
+    for student, coverage in (("dora", 0.5), ("eve", 0.7)):
+        follow(student, coverage, 0.25, 1.5)
     viewer = open_page(browser, app.url)
     viewer.get_by_text("Unlock the instructor role to see the class's results.").wait_for(
         timeout=60000
@@ -126,6 +142,16 @@ def test_the_dashboard_is_for_instructors_and_draws_the_learning_curves(browser,
     wait_for(lambda: len(panel.curves["weber"].data[0]) == 5, what="bob's five sessions")
     weber = panel.curves["weber"].data[1]
     assert weber[-1] < weber[0]  # he learned
+    # his technique over his sessions, and against the expert beside the class's median
+    wait_for(lambda: len(panel.exam_curves["expert"].data[0]) == 3, what="bob's follow sessions")
+    _, coverage, class_coverage, error = panel.exam_curves["expert"].data
+    assert list(coverage) == pytest.approx([40, 60, 90]) and list(error) == pytest.approx(
+        [30, 20, 10]
+    )
+    assert list(class_coverage) == pytest.approx([50, 60, 90])  # medians of 40/50/70, 60, 90
+    technique = panel.exam_curves["technique"].data
+    assert len(technique[0]) == 8  # five compliance sessions and three follow sessions
+    assert list(technique[1][-3:]) == pytest.approx([2.0, 2.5, 3.0])
 
     def drawn_charts() -> int:  # charts with a sized canvas holding over 200 inked pixels
         inked = page.evaluate(
@@ -136,7 +162,7 @@ def test_the_dashboard_is_for_instructors_and_draws_the_learning_curves(browser,
         )
         return sum(1 for n in inked if n > 200)
 
-    wait_for(lambda: drawn_charts() >= 3, timeout=60, what="three drawn uPlot charts")
+    wait_for(lambda: drawn_charts() >= 5, timeout=60, what="five drawn uPlot charts")
     page.screenshot(path=str(SHOTS / "training_dashboard.png"), full_page=True, timeout=90000)
     with page.expect_download(timeout=60000) as download:
         page.get_by_role("button", name="Export CSV").click(timeout=60000)

@@ -310,7 +310,7 @@ class Examiner:
         self.host.view.see_through(True)
 
     def _clear_reveal(self) -> None:
-        for node in self.reveal:
+        for node in reversed(self.reveal):  # a label before the marker it hangs from
             node.remove()
         self.reveal = []
         self.host.view.see_through(False)

@@ -352,7 +352,7 @@ class FollowPanel(Panel):
         follower = self.host.follower
         assert follower is not None
         self.follower = follower
-        self.student = gui.add_text("Name or ID", "")
+        self.student = gui.add_text("Follower (name or ID)", "")
         self.case = gui.add_dropdown("Reference", follower.cases() or ("-",))
         self.pace = gui.add_dropdown("Pace", PACES, initial_value="expert")
         self.gain = gui.add_slider(

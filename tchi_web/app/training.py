@@ -128,13 +128,22 @@ class Results:
                 listener()
 
 
-def _chart(gui: viser.GuiApi, x_label: str, *lines: tuple[str, str]) -> viser.GuiUplotHandle:
-    """A dashboard chart: ``x_label`` along x, one line per (label, colour)."""
+def _chart(
+    gui: viser.GuiApi, x_label: str, *lines: tuple[str, str], title: str | None = None
+) -> viser.GuiUplotHandle:
+    """A dashboard chart: ``x_label`` along x, one line per (label, colour); the class's lines
+    (grey) dashed, so that a student's own line shows where they coincide."""
     return gui.add_uplot(
+        title=title,
         data=(np.zeros(1),) * (len(lines) + 1),
         series=(
             viser.uplot.Series(label=x_label),
-            *(viser.uplot.Series(label=label, stroke=colour, width=2) for label, colour in lines),
+            *(
+                viser.uplot.Series(label=label, stroke=colour, width=2, dash=(6.0, 4.0))
+                if label.startswith("class")
+                else viser.uplot.Series(label=label, stroke=colour, width=2)
+                for label, colour in lines
+            ),
         ),
         scales={"x": viser.uplot.Scale(time=False, auto=True)},
         aspect=2.0,
@@ -583,6 +592,7 @@ class DashboardPanel(Panel):
                     ("median press (N)", "#0072B2"),
                     ("class median (N)", "#999999"),
                     ("pressing in (cm/s, mean)", "#D55E00"),
+                    title="Technique over the sessions",
                 ),
                 "expert": _chart(
                     gui,
@@ -590,6 +600,7 @@ class DashboardPanel(Panel):
                     ("coverage (%)", "#009E73"),
                     ("class coverage (%)", "#999999"),
                     ("force error (% of peak)", "#CC79A7"),
+                    title="Against the expert's reference (exams, following)",
                 ),
             }
             self.exams = gui.add_markdown("")

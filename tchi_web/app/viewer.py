@@ -476,7 +476,7 @@ class ClientPlayer:
         self.compare_pick.on_update(self._compare_changed)
         self.align.on_update(self._compare_changed)
         self.token = gui.add_text("Instructor token", "")
-        self.unlock = gui.add_button("Unlock deleting")
+        self.unlock = gui.add_button("Unlock instructor actions")
         self.unlock.on_click(self._unlock)
         self.delete = gui.add_button("Delete this recording", color="red", disabled=True)
         self.delete.on_click(self._delete)
