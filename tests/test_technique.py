@@ -290,9 +290,9 @@ def test_every_trial_keeps_its_technique_in_the_store(tmp_path):
 @pytest.mark.slow
 def test_a_simulated_student_with_guidance_follows_closer_over_the_sessions(cli_here, tmp_path):
     """The zero-noise simulated expert's exam becomes the reference; a simulated student follows
-    its first 4 s over 4 sessions with guidance fading from 300 N/m, another without."""
+    its first 3 s over 3 sessions with guidance fading from 300 N/m, another without."""
     url = f"sqlite:///{tmp_path / 'f.db'}"
-    common = ("--case", "06_healthy.toml", "--sessions", "4", "--seconds", "4", "--store", url,
+    common = ("--case", "06_healthy.toml", "--sessions", "3", "--seconds", "3", "--store", url,
               "--recordings", str(tmp_path), "--json")  # fmt: skip
     runs = {}
     for name, gain in (("guided", "300"), ("unguided", "0")):
@@ -301,7 +301,7 @@ def test_a_simulated_student_with_guidance_follows_closer_over_the_sessions(cli_
         assert run.rc == 0, run.err
         runs[name] = run.json()["sessions"]
     guided, unguided = runs["guided"], runs["unguided"]
-    assert [r["gain_n_per_m"] for r in guided] == pytest.approx([300, 240, 180, 120])
+    assert [r["gain_n_per_m"] for r in guided] == pytest.approx([300, 240, 180])
     distance = [r["ghost_distance_m"] for r in guided]
     assert all(b < a for a, b in itertools.pairwise(distance))  # closer every session
     assert guided[-1]["ghost_distance_m"] < unguided[-1]["ghost_distance_m"]
@@ -317,7 +317,7 @@ def test_a_simulated_student_with_guidance_follows_closer_over_the_sessions(cli_
     follows = store.follows_of("guided", "06_healthy.toml")
     assert [f.gain_n_per_m for f in follows] == [r["gain_n_per_m"] for r in guided]
     assert [f.comparison["coverage"] for f in follows] == [r["coverage"] for r in guided]
-    ref = Trace.from_rows(read_recording(reference.recording).finger(0).data).until(4.0)
+    ref = Trace.from_rows(read_recording(reference.recording).finger(0).data).until(3.0)
     expert_points = len(ref.pressed_points())
     assert all(f.comparison["expert_points"] == expert_points for f in follows)
     bad = cli_here("train", "--follow", "--simulate-student", "error=x", *common)

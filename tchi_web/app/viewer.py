@@ -1055,7 +1055,7 @@ def technique_view(
     t = technique([mine], sites)
     lines = [
         f"Press force 10th/median/90th percentile {_n(t.force_p10_n)}/{_n(t.force_p50_n)}"
-        f"/{_n(t.force_p90_n)} N, peak {t.peak_force_n:.2f} N; pressing speed "
+        f"/{_n(t.force_p90_n)} N, peak {t.peak_force_n:.2f} N; pressing speed (mean going in) "
         f"{_n(t.press_speed_m_s, '.3f')} m/s; {len(t.order)} segment-sides pressed."
     ]
     if compare_with is None:
