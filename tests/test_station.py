@@ -2,6 +2,7 @@
 headless websocket client of a real viser server, and the trial metrics the servo process
 follows from every tick."""
 
+import dataclasses
 import itertools
 import math
 import os
@@ -19,7 +20,13 @@ from tchi_web.core import Geometry, TchiError
 from tchi_web.design import Design, Task, evaluate
 from tchi_web.devices import ServoGroup, ServoLoop, open_device
 from tchi_web.devices.process import LoopProcess, ResetMetrics
-from tchi_web.devices.recording import ROW_DTYPE, Retention, prune_recordings, read_recording
+from tchi_web.devices.recording import (
+    ROW_DTYPE,
+    RecordingError,
+    Retention,
+    prune_recordings,
+    read_recording,
+)
 from tchi_web.haptics import SCENES, load_scene
 from tchi_web.haptics.scene import TOUCH_RADIUS_M, ContactMetrics
 
@@ -262,3 +269,42 @@ def test_the_design_panel_follows_the_device_and_saves_the_report(make_app):
         wait_for(lambda: page.seen("tchi-design-report.html"), 120.0, "the report sent")
     finally:
         page.close()
+
+
+def test_a_station_runs_its_loop_at_the_rate_asked(tmp_path, cli_here):
+    """``serve --rate``: the servo process ticks at it (the recording's clock steps by its
+    period, its header says it) and the design study's stability bounds use it."""
+    from tchi_web.design.study import delay_stable_stiffness, stable_stiffness
+
+    station = Station(SCENES / "back.toml", devices="sim", rate_hz=2000.0, recordings=tmp_path)
+    station.start()
+    try:
+        assert station.rate_hz == 2000.0
+        wait_for(lambda: station.recording is not None, what="the recording")
+
+        def recorded() -> int:
+            try:
+                return len(read_recording(station.recording))
+            except RecordingError:  # the servo process has not opened it yet
+                return 0
+
+        wait_for(lambda: recorded() > 400, what="ticks recorded")
+        recording = read_recording(station.recording)
+        assert recording.meta["rate_hz"] == 2000.0
+        steps = np.diff(recording.data["t"])
+        assert np.median(steps) == pytest.approx(0.0005, rel=1e-3)  # the loop clock, per tick
+        design = station.devices[0].design()
+        assert design.rate_hz == 2000.0
+        design = dataclasses.replace(design, damping_ns_per_m=2.0)  # a mechanism's damping
+        b, damping = design.damping_ns_per_m, design.virtual_damping_ns_per_m
+        period = 1 / 2000.0
+        assert stable_stiffness(design) == pytest.approx(2 * (b - abs(damping)) / period)
+        delay = period + design.link_latency_s  # one period of computation, and the link's
+        assert delay_stable_stiffness(design) == pytest.approx(
+            (b - abs(damping)) / (period / 2 + delay)
+        )
+    finally:
+        station.stop()
+    bad = cli_here("serve", "--rate", "5")
+    assert bad.rc == 2 and "--rate must be 10..20000 Hz, got 5" in bad.err
+    assert len(bad.err.strip().splitlines()) == 1

@@ -242,11 +242,12 @@ class Readout:
         periods = process.recent_periods(TIMING_WINDOW_S)
         if len(periods) > 10:
             jitter = np.abs(periods - process.period) * 1e3
+            twice = 2 * process.period
             timing = (
-                f"{len(periods) / periods.sum():.1f} Hz, jitter p50 "
-                f"{np.percentile(jitter, 50):.3f} ms, p99 {np.percentile(jitter, 99):.3f} ms"
-                f", {int(np.sum(periods > 0.002))} periods over 2 ms "
-                f"(last {TIMING_WINDOW_S:g} s)"
+                f"{len(periods) / periods.sum():.1f} Hz of the asked {1 / process.period:g}, "
+                f"jitter p50 {np.percentile(jitter, 50):.3f} ms, p99 "
+                f"{np.percentile(jitter, 99):.3f} ms, {int(np.sum(periods > twice))} periods "
+                f"over two ({twice * 1e3:g} ms; last {TIMING_WINDOW_S:g} s)"
             )
         else:
             timing = "starting"

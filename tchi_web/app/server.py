@@ -100,6 +100,7 @@ class TchiApp:
             `recordings_dir`); the instructor can stop and restart it.
         retention: how much of ``recordings`` is kept (`Retention`; None keeps all).
         lighting: how the 3D view is lit (`Lighting`: "plain" for computers without a GPU).
+        rate_hz: the servo loop's rate, Hz.
     """
 
     def __init__(
@@ -112,6 +113,7 @@ class TchiApp:
         instructor_token: str | None = None,
         update_hz: float = 40.0,
         mode: Mode = "force",
+        rate_hz: float = 1000.0,
         panels: Sequence[type[Panel]] = DEFAULT_PANELS,
         store: Store | None = None,
         method: Method = "staircase",
@@ -127,6 +129,7 @@ class TchiApp:
             scene_path,
             devices=device,
             mode=mode,
+            rate_hz=rate_hz,
             instructor_token=instructor_token,
             record=record,
             recordings=recordings,

@@ -21,6 +21,7 @@ its loop, change its settings and read what it would show (`DeviceState.compute_
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import secrets
@@ -371,11 +372,17 @@ class DeviceState:
             self._design = (key, self.judged())
         return self._design[1]
 
+    def design(self) -> Design:
+        """The device as it stands as a `Design`, at the rate its loop runs at."""
+        scene = self.station.scene
+        design = Design.of_scene(scene, self.index, name=self.name)
+        return dataclasses.replace(design, rate_hz=self.station.rate_hz)
+
     def judged(self, *, with_sensitivity: bool = False) -> Judgement:
         """The design study of the device as it stands, computed now (`design_study` keeps
         one; ``with_sensitivity`` adds the sensitivity table, a few seconds more)."""
         scene = self.station.scene
-        design = Design.of_scene(scene, self.index, name=self.name)
+        design = self.design()
         task = scene_task(scene, "push", DESIGN_PUSH_N, device=self.index)
         return judge(
             scene,
@@ -456,6 +463,7 @@ class Station:
         *,
         devices: str | Mapping[str, str] | None = None,
         mode: Mode = "force",
+        rate_hz: float = 1000.0,
         instructor_token: str | None = None,
         record: bool = True,
         recordings: str | Path | None = None,
@@ -481,7 +489,7 @@ class Station:
         self._listed_at = -LISTING_S
         self._record_at_start = record
         self.lock = threading.RLock()  # guards the state below (every device's)
-        self.process = LoopProcess(self.scene.path or scene_path, uris, mode=mode)
+        self.process = LoopProcess(self.scene.path or scene_path, uris, mode=mode, rate_hz=rate_hz)
         self.devices = [DeviceState(self, k, uri, history_rows) for k, uri in
                         enumerate(uris.values())]  # fmt: skip
         """Every device's state, in the scene's order."""
@@ -550,7 +558,7 @@ class Station:
         meta = {
             "device": " ".join(f"{d.name}={d.uri}" for d in self.devices),
             "mode": self.mode,
-            "rate_hz": 1.0 / self.process.period,
+            "rate_hz": self.rate_hz,
         }
         with self.lock:
             self.process.send(Record(str(path), meta))
@@ -626,6 +634,12 @@ class Station:
             self.recording_names = names
             self._tell("recordings")
         return names
+
+    @property
+    def rate_hz(self) -> float:
+        """The rate the servo loop runs at, Hz (its recordings, the design study and the Loop
+        panel use it)."""
+        return 1.0 / self.process.period
 
     def note(self, kind: str, text: str, **fields: Any) -> None:
         """Add a note to the recording under way at the loop's current time (see

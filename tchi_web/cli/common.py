@@ -133,6 +133,12 @@ def server_arguments(p: argparse.ArgumentParser, port: int = 8080, *, mode: bool
     )
     if mode:
         mode_argument(p)
+        p.add_argument(
+            "--rate",
+            type=float,
+            default=1000.0,
+            help="the servo loop's rate, Hz (default 1000; stiff contact wants more)",
+        )
 
 
 class StopSignal:
@@ -217,8 +223,18 @@ class StopSignal:
 
 
 def check_port(command: str, args: argparse.Namespace) -> None:
+    """A bad --port (and a servo server's --rate) is a usage error."""
     if not 0 < args.port < 65536:
         raise UsageError(f"tchi-web {command}: --port must be 1-65535, got {args.port}")
+    rate = getattr(args, "rate", None)
+    if rate is not None:
+        from tchi_web.devices.servo import RATE_RANGE_HZ
+
+        low, high = RATE_RANGE_HZ
+        if not (math.isfinite(rate) and low <= rate <= high):
+            raise UsageError(
+                f"tchi-web {command}: --rate must be {low:g}..{high:g} Hz, got {rate:g}"
+            )
 
 
 _INSTALLED: list[StopSignal] = []

@@ -66,6 +66,7 @@ def serve_app(
             port=args.port,
             instructor_token=args.instructor_token,
             mode=args.mode,
+            rate_hz=args.rate,
             record=not args.no_record,
             recordings=args.recordings,
             retention=retention(args),
