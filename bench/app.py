@@ -75,7 +75,7 @@ def loop_figures(app: TchiApp, seconds: float, window: float | None = None) -> d
         "rate_hz": (len(periods)) / periods.sum(),
         "jitter_p50_ms": float(np.percentile(jitter, 50)),
         "jitter_p99_ms": float(np.percentile(jitter, 99)),
-        "over_2ms_share": float(np.mean(periods > 0.002)),
+        "over_two_periods_share": float(np.mean(periods > 2 * app.station.process.period)),
     }
 
 
@@ -245,10 +245,11 @@ def main() -> None:
     if isinstance(browser, dict):
         phases.append(("Chromium", browser))
     for name, f in phases:
+        over = f["over_two_periods_share"]
         print(
             f"  {name:>10}: rate {f['rate_hz']:.2f} Hz, jitter p50 {f['jitter_p50_ms']:.4f} ms, "
-            f"p99 {f['jitter_p99_ms']:.4f} ms, periods over 2 ms "
-            f"{100 * f['over_2ms_share']:.3f}% ({versus_floor(f['over_2ms_share'], floor)})"
+            f"p99 {f['jitter_p99_ms']:.4f} ms, periods over two "
+            f"{100 * over:.3f}% ({versus_floor(over, floor)})"
         )
     for name, f in phases[1:]:
         print(

@@ -122,9 +122,9 @@ def timing(stats: LoopStats, floor: float, loops: list[ServoLoop]) -> None:
         f"{stats.jitter_p99_ms:.4f} ms"
     )
     print(
-        f"  periods over 2 ms: {stats.over_2ms} of {periods} "
-        f"({100 * stats.over_2ms / periods:.3f}%; target < 0.1%; "
-        f"{versus_floor(stats.over_2ms / periods, floor)}), missed deadlines "
+        f"  periods over two periods: {stats.over_two_periods} of {periods} "
+        f"({100 * stats.over_two_periods / periods:.3f}%; target < 0.1%; "
+        f"{versus_floor(stats.over_two_periods / periods, floor)}), missed deadlines "
         f"{stats.missed}, stale samples {stale}, link lost {stats.link_lost}"
     )
 

@@ -262,7 +262,8 @@ def _report(args: argparse.Namespace, group: ServoGroup, playback: _Playback | N
     print(
         f"{st.ticks} ticks of {len(group.loops)} device{'s' * (len(group.loops) != 1)} in "
         f"{st.duration_s:.3f} s: {st.rate_hz:.1f} Hz, jitter p50 {st.jitter_p50_ms:.3f} ms, p99 "
-        f"{st.jitter_p99_ms:.3f} ms, {st.missed} missed, {st.over_2ms} periods over 2 ms"
+        f"{st.jitter_p99_ms:.3f} ms, {st.missed} missed, {st.over_two_periods} periods over two "
+        f"({2000 / args.rate:g} ms)"
     )
     spans = playback.spans if playback is not None else [[] for _ in group.loops]
     for name, loop, missed in zip(group.names, group.loops, spans, strict=True):

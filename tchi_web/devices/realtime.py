@@ -54,8 +54,8 @@ GC_YOUNG_COLLECT_AT = 350
 default threshold (700), so that a tick never reaches the threshold and collects inside."""
 RING_TICKS = 1 << 16
 """Tick start times kept for the live timing read-outs (65 s at 1 kHz)."""
-OVER_BUDGET_S = 0.002
-"""A period longer than this (s) is over budget: twice the 1 kHz period."""
+OVER_BUDGET_PERIODS = 2
+"""A tick period longer than this many nominal periods is over budget (2 ms at 1 kHz)."""
 SWITCH_INTERVAL_S = 0.0005
 """Python's thread switch interval during a run, s (default 5 ms): a thread busy in pure
 Python (a web server encoding frames) gives the GIL back to the loop within 0.5 ms."""
@@ -125,8 +125,8 @@ class PeriodTally:
     """Figures of a run's tick periods in bounded memory, however long it runs.
 
     A histogram of the jitter |period - nominal| in `BIN_S` bins up to 20 ms (the last bin
-    holds everything longer), the count of periods over `OVER_BUDGET_S`, and the first and
-    last start.
+    holds everything longer), the count of periods over `OVER_BUDGET_PERIODS` nominal ones
+    (``over_budget``), and the first and last start.
     """
 
     BIN_S = 1e-7
@@ -135,6 +135,7 @@ class PeriodTally:
 
     def __init__(self, period_s: float):
         self.period_s = period_s
+        self.budget_s = OVER_BUDGET_PERIODS * period_s
         self.bins = [0] * self.BINS
         self.periods = 0
         self.over_budget = 0
@@ -150,7 +151,7 @@ class PeriodTally:
         period = start_s - self.last
         self.last = start_s
         self.periods += 1
-        self.over_budget += period > OVER_BUDGET_S
+        self.over_budget += period > self.budget_s
         self.bins[min(int(abs(period - self.period_s) / self.BIN_S), self.BINS - 1)] += 1
 
     def jitter_percentile_ms(self, q: float) -> float:

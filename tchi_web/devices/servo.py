@@ -135,7 +135,7 @@ class LoopStats:
     rate_hz: float = field(default=0.0, metadata=_rounded(3))
     jitter_p50_ms: float = field(default=0.0, metadata=_rounded(4))
     jitter_p99_ms: float = field(default=0.0, metadata=_rounded(4))
-    over_2ms: int = 0
+    over_two_periods: int = 0
     duration_s: float = field(default=0.0, metadata=_rounded(4))
     priority: str = ""
     """"SCHED_FIFO" when the loop's thread got real-time priority, else "normal"."""
@@ -834,7 +834,7 @@ class ServoGroup:
             s.rate_hz = tally.periods / s.duration_s if s.duration_s > 0 else 0.0
             s.jitter_p50_ms = tally.jitter_percentile_ms(50)
             s.jitter_p99_ms = tally.jitter_percentile_ms(99)
-            s.over_2ms = tally.over_budget
+            s.over_two_periods = tally.over_budget
         for loop, stage_sum in zip(self.loops, stage_sums, strict=True):
             loop.summarise(s.ticks, stage_sum)
         every = {k: sum(sums[k] for sums in stage_sums) for k in STAGES}
