@@ -70,12 +70,12 @@ def test_a_student_follows_the_expert_s_ghost_with_guidance(browser, follow_app)
     wait_for(lambda: _ghost_visible(page) is False, timeout=60, what="the ghost hidden")
     # the session is measured against the reference, shown and kept
     store = follower.store
-    wait_for(lambda: follower.last is not None, what=f"the session measured {follower.student!r}")
+    wait_for(lambda: follower.last is not None, what="the session measured")
     (row,) = wait_for(lambda: store.follows_of("ana", "06_healthy.toml"), what="the session kept")
     assert row.gain_n_per_m == 100.0 and 0.0 <= row.guidance_share <= 1.0
     assert row.comparison["expert_points"] == 54  # the expert pressed every segment-side
     rows = read_recording(app.station.recording).finger(0).data
-    rows = rows[rows["t"] >= since]
+    rows = rows[(rows["t"] >= since) & (rows["t"] <= since + row.duration_s + 1e-9)]  # its stretch
     force = np.linalg.norm(np.stack([rows["fr_x"], rows["fr_y"], rows["fr_z"]], 1), axis=1)
     pressed = np.stack([rows["proxy_x"], rows["proxy_y"], rows["proxy_z"]], 1)[
         rows["in_contact"].astype(bool) & (force >= 2.0)

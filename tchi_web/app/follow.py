@@ -200,7 +200,7 @@ class Follower:
             points = np.stack([rows["x"], rows["y"], rows["z"]], axis=1)[keep].astype(float)
             paths.append((t[keep], points))
         student = student.strip()
-        done = len(self.store.follows_of(student, case)) if student else 0
+        done = self._sessions_done(student, case)  # asked before the lock is taken
         with station.lock:
             self.paths, self.case, self.student = paths, case, student
             self.pace = "expert" if feel else pace
@@ -244,10 +244,15 @@ class Follower:
             if fade_sessions is not None:
                 self.fade_sessions = int(fade_sessions)
             if self.following:
-                done = len(self.store.follows_of(self.student, self.case)) if self.student else 0
+                done = self._sessions_done(self.student, self.case)
                 self.session_gain_n_per_m = faded_gain(self.gain_n_per_m, done, self.fade_sessions)
                 self._send()  # the ghost starts again from the reference's start
         self.host.sync_widgets()
+
+    def _sessions_done(self, student: str, case: str | None) -> int:
+        """The student's stored follow sessions of the case (0 without a name: nothing
+        fades)."""
+        return len(self.store.follows_of(student, case)) if student else 0
 
     def stop(self) -> None:
         """End the session: the guidance goes; the followed stretch is measured, compared with
@@ -256,12 +261,12 @@ class Follower:
         with station.lock:
             if not self.following:
                 return
+            share = self._share()  # read before the guide goes: then it is published no more
             for device in station.devices:
                 device.link.send(SetGuide((), ()))
             for handle in (*self.ghosts, *self.trails):
                 handle.visible = False
             case, since = cast("str", self.case), self._since_s
-            share = self._share()
             self.case, self.client_id, self.message = None, None, ""
         traces = recorded_traces(station, since)
         sites = _sites(station)

@@ -131,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
     if args.follow:
         if case is None:
             raise UsageError("tchi-web train: --follow needs --case (whose reference to follow)")
-        return _follow(args, case, open_store(args.store))
+        follower, name = _follower(args)  # every option checked before the store is made
+        return _follow(args, case, follower, name, open_store(args.store))
     student, name, seed = _student(args)
     store = open_store(args.store)
     if case is not None:
@@ -340,14 +341,13 @@ def _follow_once(scene, follower, references, sites, gain, store, name, case_nam
     return row, float(np.mean([r.corrected_share() for r in runs]))
 
 
-def _follow(args: argparse.Namespace, case, store) -> int:
+def _follow(args: argparse.Namespace, case, follower, name: str, store) -> int:
     """``--sessions`` simulated follow sessions of ``case``'s reference, stored."""
     from pathlib import Path
 
     from tchi_web.training.exam import UNITS, unit_name
     from tchi_web.training.technique import faded_gain
 
-    follower, name = _follower(args)
     where, references = _reference(args, case, store)
     case_name = Path(case.path).name
     scene = case.scene()

@@ -361,8 +361,7 @@ def compare(
     press_n: float = PRESS_N,
 ) -> Comparison:
     """``student`` against the expert's ``reference`` (see the module docstring)."""
-    from dtaidistance import dtw  # imported here: only a comparison needs them
-    from scipy.stats import kendalltau
+    from dtaidistance import dtw  # imported here: only a comparison needs it
 
     expert_points = reference.pressed_points(press_n)
     pressed = student.proxy[student.force_n >= press_n]
@@ -380,13 +379,7 @@ def compare(
     peak_e = float(reference.force_n.max())
     mine = technique([student], sites, press_n=press_n)
     theirs = technique([reference], sites, press_n=press_n)
-    common = [n for n in theirs.order if n in mine.order]
-    tau = None
-    if len(common) >= 2:
-        result = kendalltau(
-            [theirs.order.index(n) for n in common], [mine.order.index(n) for n in common]
-        )
-        tau = float(cast("float", result[0]))
+    tau = _order_tau(theirs.order, mine.order)
     return Comparison(
         coverage=covered / len(expert_points) if len(expert_points) else None,
         covered=covered,
@@ -403,27 +396,35 @@ def compare(
     )
 
 
+def _order_tau(theirs: Sequence[str], mine: Sequence[str]) -> float | None:
+    """Kendall's tau of the first-press order of the sites in both orders (scipy's
+    `kendalltau`; None under two in common)."""
+    from scipy.stats import kendalltau  # imported here: only a comparison needs it
+
+    common = [n for n in theirs if n in mine]
+    if len(common) < 2:
+        return None
+    result = kendalltau([theirs.index(n) for n in common], [mine.index(n) for n in common])
+    return float(cast("float", result[0]))
+
+
 def compare_fingers(
     students: Sequence[Trace], references: Sequence[Trace], sites: Mapping[str, Point]
 ) -> dict[str, Any]:
     """Each finger against the reference's finger of the same number (`compare`), pooled
     (`Comparison.figures`' keys): the points covered and the expert's added, the force error's
     RMS over every finger's warping path (relative to the expert's highest peak), the highest
-    peaks' ratio, and the order agreement of the fingers' sites together; with several fingers,
-    ``per_finger`` (name -> that finger's figures).
+    peaks' ratio, and the order agreement of the fingers' sites together (one finger: its
+    `compare`'s figures), and ``per_finger`` (name -> that finger's figures).
 
     Raises:
         ParameterError: not as many student fingers as reference fingers.
     """
-    from scipy.stats import kendalltau
-
     if len(students) != len(references) or not students:
         raise ParameterError(
             f"the student has {len(students)} finger(s), the reference {len(references)}"
         )
     each = [compare(s, r, sites) for s, r in zip(students, references, strict=True)]
-    if len(each) == 1:
-        return each[0].figures()
     covered = sum(c.covered for c in each)
     points = sum(c.expert_points for c in each)
     squares = np.concatenate(
@@ -431,12 +432,7 @@ def compare_fingers(
     )
     rms = float(np.sqrt(squares.mean()))
     peak_e = max(float(r.force_n.max()) for r in references)
-    mine, theirs = technique(students, sites).order, technique(references, sites).order
-    common = [n for n in theirs if n in mine]
-    tau = None
-    if len(common) >= 2:
-        result = kendalltau([theirs.index(n) for n in common], [mine.index(n) for n in common])
-        tau = float(cast("float", result[0]))
+    tau = _order_tau(technique(references, sites).order, technique(students, sites).order)
     return {
         "coverage": covered / points if points else None,
         "covered": covered,
