@@ -127,6 +127,15 @@ def timing(stats: LoopStats, floor: float, loops: list[ServoLoop]) -> None:
         f"{versus_floor(stats.over_two_periods / periods, floor)}), missed deadlines "
         f"{stats.missed}, stale samples {stale}, link lost {stats.link_lost}"
     )
+    print(
+        f"  a tick's work (every device's and the group's): median {stats.tick_p50_us:.1f} µs, "
+        f"p99 {stats.tick_p99_us:.1f} µs; ticking in {_how(loops)}"
+    )
+
+
+def _how(loops: list[ServoLoop]) -> str:
+    whys = {loop.compiled_why for loop in loops}
+    return "one compiled call per device" if whys == {""} else "Python (" + "; ".join(whys) + ")"
 
 
 def run_two(seconds: float, floor: float) -> None:

@@ -107,7 +107,9 @@ def test_sequence_tracker_counts_loss_duplicates_and_reordering():
 def test_a_frame_that_arrives_while_the_host_is_held_up_is_not_late_forever():
     """The host can be held up between starting a read and receiving (a descheduled CPU); a
     frame sent in that gap must not become the 'fastest' one that makes every later frame
-    late. Real UDP sockets; the device side sends during the hold-up."""
+    late. Real UDP sockets; the device side sends during the hold-up. The hold-up is injected
+    into the Python transport's receive, so this runs the Python reference link (the compiled
+    one takes its arrival time after its drain the same way)."""
     scene = load_scene(WALL)
     device_side, address = UdpTransport.listen(parse_device_uri("udp://127.0.0.1:0"))
     sample = Sample((0, 0, 0), (0.22, 0.22, 0.22), 0, Status.ENABLED, Fault.NONE).pack()
@@ -129,7 +131,9 @@ def test_a_frame_that_arrives_while_the_host_is_held_up_is_not_late_forever():
 
     transport = HeldUp.connect(parse_device_uri(address))
     host_addr = transport.sock.getsockname()
-    link = LinkDevice(transport, "udp://test", scene.geometry, scene.hardware, scene.limits)
+    link = LinkDevice(
+        transport, "udp://test", scene.geometry, scene.hardware, scene.limits, compiled=False
+    )
     transport.hold = True
     assert link.read() is not None
     transport.hold = False

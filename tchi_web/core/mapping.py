@@ -84,7 +84,7 @@ class MappedForce:
 
 # Active-set patterns for the nearest strategy: per cable -1 (free), 0 (at t_min) or 1 (at
 # t_max); faces first, then edges, then vertices.
-_PATTERNS = sorted(
+ACTIVE_SETS = sorted(
     (p for p in itertools.product((-1, 0, 1), repeat=3) if p.count(-1) < 3),
     key=lambda p: -p.count(-1),
 )
@@ -179,13 +179,13 @@ def _nearest(
     if abs(det) > WELL_CONDITIONED_DET:
         # First guess: the violated cables held at the bound they cross.
         guess = tuple(0 if ti < lo else 1 if ti > hi else -1 for ti in t0)
-        for pattern in (guess, *_PATTERNS):
+        for pattern in (guess, *ACTIVE_SETS):
             t = _candidate(u, f, pattern, lo, hi, tol)
             if t is not None and _is_kkt(u, pattern, _residual(u, f, t), tol):
                 return t[0], t[1], t[2]
     best, best_kkt, best_any = None, math.inf, math.inf
     fallback = None
-    for pattern in _PATTERNS:
+    for pattern in ACTIVE_SETS:
         t = _candidate(u, f, pattern, lo, hi, tol)
         if t is None:
             continue

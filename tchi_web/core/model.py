@@ -53,7 +53,7 @@ SINGULAR_TOLERANCE_M = 1e-6
 POSITION_LIMIT_M = 1e3
 """Fingertip coordinates beyond ±1 km are rejected as garbage rather than computed with."""
 
-_FK_ROUNDING = 1e-12
+FK_ROUNDING = 1e-12
 """Relative slack on y² in forward kinematics, so rounding noise at y = 0 is not an error."""
 
 
@@ -255,7 +255,7 @@ def forward_kinematics(geometry: Geometry, lengths: np.ndarray | Sequence[float]
     x = (sq[..., 0] - sq[..., 1] - lx * lx) / (2.0 * lx)
     z = (sq[..., 2] - sq[..., 1] - lz * lz) / (2.0 * lz)
     y2 = sq[..., 1] - x * x - z * z
-    bad = y2 < -_FK_ROUNDING * np.maximum(sq[..., 1], 1.0)
+    bad = y2 < -FK_ROUNDING * np.maximum(sq[..., 1], 1.0)
     if np.any(bad):
         index = np.flatnonzero(np.atleast_1d(bad))[0]
         xi, zi = np.atleast_1d(x)[index], np.atleast_1d(z)[index]
@@ -286,7 +286,7 @@ def _forward_kinematics_1(
     z = (L3 * L3 - sq2 - lz * lz) / (2.0 * lz)
     y2 = sq2 - x * x - z * z
     if y2 < 0.0:
-        if y2 < -_FK_ROUNDING * max(sq2, 1.0):
+        if y2 < -FK_ROUNDING * max(sq2, 1.0):
             reach = math.hypot(x, z)
             raise UnreachableError(
                 f"cable lengths {[L1, L2, L3]} m are unreachable: the three spheres miss each "

@@ -272,7 +272,8 @@ def clearance_floats(
 def device_clearances(
     bases, tips, fingertip_radius_m: float = THIMBLE_RADIUS_M
 ) -> tuple[list[float], float, tuple[int, int, int, int]]:
-    """Every pair of several devices at one pose (`clearance_floats`), on floats.
+    """Every pair of several devices at one pose (`clearance_floats`), on floats (the servo
+    loop runs its compiled twin, ``_servo.clearances``, tested against it).
 
     Args:
         bases: each device's three base points (floats, world, m); tips: each one's fingertip

@@ -19,6 +19,7 @@ from dataclasses import replace
 from typing import Any
 
 from tchi_web.core import Geometry, HardwareSpec, ParameterError, TensionLimits, VecLike
+from tchi_web.devices._servo import Link
 from tchi_web.devices.device import (
     DeviceSample,
     DeviceStatus,
@@ -27,16 +28,22 @@ from tchi_web.devices.device import (
     tchi_specs,
 )
 from tchi_web.devices.protocol import (
+    DEVICE_INFO_DIRECTIONS_AT,
+    DEVICE_INFO_PAYLOAD,
+    MAX_GAP,
     Command,
     DeviceInfo,
+    Fault,
     FrameError,
     MessageType,
     Sample,
     SequenceTracker,
+    Status,
     encode,
     f32,
     now_us,
 )
+from tchi_web.devices.transports import UdpTransport
 from tchi_web.devices.uri import DeviceError, Transport
 
 __all__ = ["LOST_AFTER_S", "LinkDevice", "adopt_device_info", "device_accepts"]
@@ -188,6 +195,10 @@ class LinkDevice(HapticDevice):
             DEVICE_INFO must match them and fills in the rest (`adopt_device_info`).
         on_adopt: called with the adopted hardware and limits when DEVICE_INFO changed them
             (the servo loop's scene follows).
+        compiled: on UDP, read and send through the compiled `Link` (``wire``), which
+            the compiled servo tick (`tchi_web.devices.compiled`) reads in its one call; False
+            keeps the Python decoder and `SequenceTracker` (the reference it is tested
+            against). Either way the frames, the counts and the samples are the same.
     """
 
     def __init__(
@@ -202,6 +213,7 @@ class LinkDevice(HapticDevice):
         lost_after_s: float = LOST_AFTER_S,
         explicit: frozenset[str] = frozenset(),
         on_adopt: Any = None,
+        compiled: bool = True,
     ):
         self.transport, self.uri = transport, uri
         self.geometry, self.hardware, self.limits = geometry, hardware, limits
@@ -220,8 +232,23 @@ class LinkDevice(HapticDevice):
         self._last_arrival = 0.0
         self._offset_us: int | None = None
         self._seq = 0
+        self.wire: Link | None = None
+        if compiled and isinstance(transport, UdpTransport):
+            host, port = transport.peer or ("", 0)
+            self.wire = Link(
+                transport.sock.fileno(),
+                host,
+                port,
+                MAX_GAP,
+                LATE_AFTER_US,
+                DEVICE_INFO_PAYLOAD.size,
+                DEVICE_INFO_DIRECTIONS_AT,
+            )
 
     def _send(self, type_: MessageType, payload: bytes = b"") -> None:
+        if self.wire is not None:
+            self.wire.send(int(type_), payload)
+            return
         self._seq += 1
         self.transport.send(encode(type_, self._seq, now_us(), payload))
 
@@ -292,6 +319,8 @@ class LinkDevice(HapticDevice):
         self.transport.close()
 
     def read(self) -> DeviceSample | None:
+        if self.wire is not None:
+            return self._read_wire(self.wire)
         frames = self.transport.receive()
         now = time.monotonic()  # after receiving: a frame's arrival is never before its sending
         for frame in frames:
@@ -343,18 +372,67 @@ class LinkDevice(HapticDevice):
             )
             self._last_arrival = now
             self._status.faults = sample.faults
-        if self.transport.error:
+        self._check_link(now, self.transport.error)
+        return self._latest
+
+    def _check_link(self, now: float, error: str) -> None:
+        if error:
             self._status.link_ok = False
-            self._status.message = f"{self.uri}: {self.transport.error}"
+            self._status.message = f"{self.uri}: {error}"
         elif self._latest is not None and now - self._last_arrival > self.lost_after_s:
             self._status.link_ok = False
             self._status.message = (
                 f"{self.uri}: no valid sample for {1e3 * (now - self._last_arrival):.0f} ms"
             )
+
+    def _read_wire(self, wire: Link) -> DeviceSample | None:
+        """`read` through the compiled link: it drained the socket, checked the frames and
+        their sequence numbers; what is left is DEVICE_INFO and the newest sample's units."""
+        now, infos = wire.receive()
+        for payload in infos:
+            info = DeviceInfo.unpack(payload)  # the link checked what unpack checks
+            if self.info is not None and info != self.info:
+                self._adopt(info)
+            self.info = info
+        fields = wire.sample()
+        if fields is not None and (self._latest is None or self._latest.seq != fields[1]):
+            t, seq, c, applied, age_us, status, faults = fields
+            h, step, d = self.hardware.home_lengths_m, self._metres_per_count, self._directions
+            self._latest = DeviceSample(
+                t=t,
+                seq=seq,
+                counts=c,
+                lengths=(
+                    h[0] + d[0] * c[0] * step,
+                    h[1] + d[1] * c[1] * step,
+                    h[2] + d[2] * c[2] * step,
+                ),
+                applied=applied,
+                status=Status(status),
+                faults=Fault(faults),
+                command_age_s=age_us / 1e6,
+            )
+            self._status.faults = self._latest.faults
+        self._last_arrival = wire.last_arrival
+        self._sync_stats(wire)
+        self._check_link(now, wire.error)
         return self._latest
+
+    def _sync_stats(self, wire: Link) -> None:
+        s = self._status.stats
+        s.received, s.lost, s.duplicated = wire.received, wire.lost, wire.duplicated
+        s.reordered, s.late, s.corrupt, s.jumped = (
+            wire.reordered,
+            wire.late,
+            wire.corrupt,
+            wire.jumped,
+        )
 
     def command(self, tensions: VecLike) -> None:
         values = (float(tensions[0]), float(tensions[1]), float(tensions[2]))
+        if self.wire is not None:
+            self.wire.command(*values)
+            return
         self._send(MessageType.COMMAND, Command(values).pack())
 
     def enable(self) -> None:
@@ -364,4 +442,6 @@ class LinkDevice(HapticDevice):
 
     @property
     def status(self) -> DeviceStatus:
+        if self.wire is not None:
+            self._sync_stats(self.wire)
         return self._status

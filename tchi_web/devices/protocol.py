@@ -34,9 +34,11 @@ from tchi_web.core.errors import ParameterError, TchiError
 
 __all__ = [
     "COMMAND_PAYLOAD",
+    "DEVICE_INFO_DIRECTIONS_AT",
     "DEVICE_INFO_PAYLOAD",
     "HEADER",
     "MAGIC",
+    "MAX_GAP",
     "MINOR_VERSION",
     "SAMPLE_PAYLOAD",
     "VERSION",
@@ -109,6 +111,8 @@ COMMAND_PAYLOAD = struct.Struct("<B3f")
 
 
 DEVICE_INFO_PAYLOAD = struct.Struct("<BBHHH3fIf3bBfffII20s")
+DEVICE_INFO_DIRECTIONS_AT = struct.calcsize("<BBHHH3fIf")
+"""Where DEVICE_INFO's three cable directions (int8, +1 or -1) start in its payload, bytes."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -165,6 +165,34 @@ class PeriodTally:
         return (self.BINS - 0.5) * self.BIN_S * 1e3
 
 
+class WorkTally:
+    """How long each tick's work takes (from its start to the wait for the next), in bounded
+    memory: a histogram of `BIN_S` bins up to 2 ms (the last bin holds everything longer)."""
+
+    BIN_S = 1e-7
+    """Histogram bin width, s (0.1 µs)."""
+    BINS = 20_001
+
+    def __init__(self) -> None:
+        self.bins = [0] * self.BINS
+        self.ticks = 0
+
+    def add(self, work_s: float) -> None:
+        """Count one tick's work, s."""
+        self.ticks += 1
+        self.bins[min(int(work_s / self.BIN_S), self.BINS - 1)] += 1
+
+    def percentile_us(self, q: float) -> float:
+        """The q-th percentile of the ticks' work (the middle of its bin), µs; 0 before any."""
+        rank = q / 100.0 * (self.ticks - 1)
+        seen = 0
+        for i, count in enumerate(self.bins):
+            seen += count
+            if seen > rank:
+                return (i + 0.5) * self.BIN_S * 1e6
+        return 0.0
+
+
 class PeriodRing:
     """The last `RING_TICKS` tick start times (s), for live timing read-outs.
 

@@ -46,14 +46,16 @@ from tchi_web.core import (
     UnreachableError,
     Vec3,
     VecLike,
-    device_clearances,
     forward_kinematics,
 )
+from tchi_web.devices._servo import clearances
+from tchi_web.devices.compiled import CompiledTick, compilable
 from tchi_web.devices.device import DeviceSample, HapticDevice
 from tchi_web.devices.guidance import Guide
 from tchi_web.devices.realtime import (
     PeriodRing,
     PeriodTally,
+    WorkTally,
     realtime_priority,
     realtime_section,
     spin_margin_s,
@@ -74,7 +76,9 @@ __all__ = [
     "held_off_message",
 ]
 
-STAGES: tuple[str, ...] = ("read", "kinematics", "contact", "map", "command", "record")
+STAGES: tuple[str, ...] = ("read", "kinematics", "contact", "map", "command", "tick", "record")
+"""A tick's stages, timed (µs per tick in `LoopStats.stage_us`); "tick" is the compiled tick's
+one call (`CompiledTick`), which does the five before it."""
 RATE_RANGE_HZ = (10.0, 20000.0)
 """Loop rates the loop accepts, Hz."""
 STALE_AFTER_S = 0.003
@@ -141,6 +145,11 @@ class LoopStats:
     """"SCHED_FIFO" when the loop's thread got real-time priority, else "normal"."""
     stage_us: dict[str, float] = field(default_factory=dict, metadata=_rounded(2))
     """Each stage's time per tick, every device's together, µs."""
+    tick_p50_us: float = field(default=0.0, metadata=_rounded(2))
+    """The median tick's work, every device's and the group's (from its start to the wait for
+    the next), µs, to 0.1 µs."""
+    tick_p99_us: float = field(default=0.0, metadata=_rounded(2))
+    """The 99th percentile of the ticks' work, µs."""
     record_error: str = ""
     """Why the recording stopped (a full disk, a folder removed); "" while it records. The loop
     runs on; the rows written before stay readable."""
@@ -304,6 +313,9 @@ class ServoLoop:
         fault_limit, fault_window_s: more device faults than ``fault_limit`` within
             ``fault_window_s`` (s) end the run (`Recovery`); each fault before that is
             recovered from: ENABLE with backoff, then the force ramps in again.
+        compiled: tick in one compiled call (`CompiledTick`) where the device and scene allow
+            it (`compilable`; ``compiled_why`` says why not); False always ticks in Python,
+            the reference.
     """
 
     def __init__(
@@ -323,6 +335,7 @@ class ServoLoop:
         path: Callable[[float], VecLike] | None = None,
         fault_limit: int = FAULT_LIMIT,
         fault_window_s: float = FAULT_WINDOW_S,
+        compiled: bool = True,
     ):
         if mode not in MODES:
             raise ParameterError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -340,7 +353,15 @@ class ServoLoop:
         self.stale_s = stale_s
         self.path = path
         self.realtime = realtime
-        self.state: TickState | None = None
+        self._state: TickState | None = None
+        self.want_compiled = compiled
+        self.compiled: CompiledTick | None = None
+        """The compiled tick, once the run has opened the device (`prepare`)."""
+        self.compiled_why = "" if compiled else "asked to tick in Python"
+        """Why the loop ticks in Python ("" when it is compiled)."""
+        self.work = WorkTally()
+        """How long this device's ticks take, s (its stages, from the group's loop)."""
+        self._row_pending = False  # the state is the compiled tick's row, not yet a TickState
         self.stats = DeviceStats()
         self._faults_seen = 0  # every fault bit of the run so far
         self._gain = 0.0
@@ -361,6 +382,35 @@ class ServoLoop:
     def name(self) -> str:
         """The device's name in the scene."""
         return self.scene.devices[0].name
+
+    @property
+    def state(self) -> TickState | None:
+        """The last tick's `TickState` (None before the first)."""
+        if self._row_pending:
+            assert self.compiled is not None  # only a compiled tick leaves its row pending
+            self._state, self._row_pending = self.compiled.state(), False
+        return self._state
+
+    @state.setter
+    def state(self, tick: TickState | None) -> None:
+        self._state, self._row_pending = tick, False
+
+    @property
+    def position(self) -> Vec3 | None:
+        """The last tick's fingertip, world, m (None before the first)."""
+        if self._row_pending:
+            assert self.compiled is not None
+            return self.compiled.position
+        return None if self._state is None else self._state.step.position
+
+    def prepare(self) -> None:
+        """Set up the compiled tick where it can run (`compilable`), before the run opens the
+        device."""
+        self.compiled = None
+        if self.want_compiled:
+            self.compiled_why = compilable(self)
+            if not self.compiled_why:
+                self.compiled = CompiledTick(self, RESUME_S)
 
     @property
     def safe_tensions(self) -> tuple[float, float, float]:
@@ -417,6 +467,8 @@ class ServoLoop:
 
     def reset_ramp(self) -> None:
         """Start the force ramp-in again (after a fault)."""
+        if self.compiled is not None:
+            self.compiled.release()
         self._gain, self._armed, self._resume_to = 0.0, False, 0.0
         self.gap = None
 
@@ -455,6 +507,11 @@ class ServoLoop:
         apply it (command the tensions and hand the tick to the observers)."""
         self.ticks += 1
         clock = time.perf_counter
+        compiled = self.compiled
+        if compiled is not None:
+            if compiled.tick(t, stage_sum):
+                return
+            compiled.release()  # Python ticks: the state comes back from C
         a = clock()
         sample = self._read(t)
         b = clock()
@@ -473,7 +530,7 @@ class ServoLoop:
         if guide is None:
             step = render_force(self.scene, t, x, desired, commanded, deepest, name)
         else:
-            step = self._guided(guide, t, x, desired, commanded, gain, deepest, name)
+            step = _guided(self, guide, t, x, desired, commanded, gain, deepest, name)
         e = clock()
         stage_sum["map"] += e - d
         if step is None:  # on the base plane
@@ -574,48 +631,21 @@ class ServoLoop:
         self._last_x = x
         gain = self._ramp(contact_force)  # only contact can slam a finger; guidance ramps in
         if not self._armed:
-            self._held_off(t, contact_force, deepest, name)
+            self._held_off(t, contact_force, 0.0 if deepest is None else deepest.depth, name)
         commanded = (gain * desired[0], gain * desired[1], gain * desired[2])
         return desired, commanded, gain, deepest, name
-
-    def _guided(
-        self,
-        guide: Guide,
-        t: float,
-        x: Vec3,
-        desired: Vec3,
-        commanded: Vec3,
-        gain: float,
-        deepest: Contact | None,
-        name: str,
-    ) -> HapticStep | None:
-        """The map with the guide's pull added to the contact force (ramped as it is), and
-        the contact force alone, so that the guide learns how much of its pull was rendered
-        (`Guide.rendered`)."""
-        last = self._guide_x or x
-        rate = 1.0 / self.period
-        v = ((x[0] - last[0]) * rate, (x[1] - last[1]) * rate, (x[2] - last[2]) * rate)
-        self._guide_x = x
-        pull = guide.force(x, v, self.period)
-        with_pull = tuple(desired[i] + pull[i] for i in range(3))
-        asked = tuple(commanded[i] + gain * pull[i] for i in range(3))
-        step = render_force(self.scene, t, x, with_pull, asked, deepest, name)  # type: ignore[arg-type]
-        alone = render_force(self.scene, t, x, desired, commanded, deepest, name)
-        if step is not None and alone is not None:
-            guide.rendered(t, step.rendered, alone.rendered)
-        return step
 
     def set_guide(self, guide: Guide | None) -> None:
         """Guidance towards an expert's path from the next tick (`Guide`; None: none)."""
         self.guide = guide
         self._guide_x = None
 
-    def _held_off(self, t: float, force_n: float, deepest: Contact | None, name: str) -> None:
-        """The ramp-in waits at ``t`` (s from the start): count it, note when
-        (`held_off_spans`) and say why."""
+    def _held_off(self, t: float, force_n: float, depth: float, name: str) -> None:
+        """The ramp-in waits at ``t`` (s from the start), the contact ``depth`` m deep in
+        ``name`` ("" when free) pushing ``force_n`` N: count it, note when (`held_off_spans`)
+        and say why."""
         self.stats.held_off_s += self.period
         self.held_off_spans.add(self.ticks, t)
-        depth = deepest.depth if deepest is not None else 0.0
         at_start = self.recovery.recoveries == 0 and not self.stats.faults
         self.stats.held_off = held_off_message(depth, name, force_n, at_start, self.ramp_below)
 
@@ -644,18 +674,8 @@ class ServoLoop:
         last = self.state
         if x is None:
             x = last.step.position if last is not None else tuple(self.scene.start.tolist())
-        zero = (0.0, 0.0, 0.0)
-        step = HapticStep(
-            t=t,
-            position=x,
-            proxy=x,
-            desired=zero,
-            rendered=zero,
-            tensions=safe,
-            feasible=False,
-            in_contact=False,
-        )
-        lengths = last.lengths if last is not None else zero
+        lengths = last.lengths if last is not None else (0.0, 0.0, 0.0)
+        step = _safe_step(t, x, safe)  # type: ignore[arg-type]
         self._publish(
             TickState(
                 step=step, lengths=lengths, mode=self.mode, gain=0.0, safe=True, faults=faults
@@ -666,6 +686,50 @@ class ServoLoop:
         """The run is over: this device's time per stage (µs per tick) and its link's counts."""
         self.stats.stage_us = {k: 1e6 * v / max(ticks, 1) for k, v in stage_sum.items()}
         self.stats.link = self.device.status.stats.as_dict()
+
+
+def _guided(
+    loop: ServoLoop,
+    guide: Guide,
+    t: float,
+    x: Vec3,
+    desired: Vec3,
+    commanded: Vec3,
+    gain: float,
+    deepest: Contact | None,
+    name: str,
+) -> HapticStep | None:
+    """``loop``'s map with the guide's pull added to the contact force (ramped as it is), and
+    the contact force alone, so that the guide learns how much of its pull was rendered
+    (`Guide.rendered`)."""
+    last = loop._guide_x or x
+    rate = 1.0 / loop.period
+    v = ((x[0] - last[0]) * rate, (x[1] - last[1]) * rate, (x[2] - last[2]) * rate)
+    loop._guide_x = x
+    pull = guide.force(x, v, loop.period)
+    with_pull = tuple(desired[i] + pull[i] for i in range(3))
+    asked = tuple(commanded[i] + gain * pull[i] for i in range(3))
+    step = render_force(loop.scene, t, x, with_pull, asked, deepest, name)  # type: ignore[arg-type]
+    alone = render_force(loop.scene, t, x, desired, commanded, deepest, name)
+    if step is not None and alone is not None:
+        guide.rendered(t, step.rendered, alone.rendered)
+    return step
+
+
+def _safe_step(t: float, x: Vec3, tensions: Vec3) -> HapticStep:
+    """A tick at ``t`` (s) that commanded the safe ``tensions`` (N) with the fingertip at ``x``
+    (m): nothing rendered."""
+    zero = (0.0, 0.0, 0.0)
+    return HapticStep(
+        t=t,
+        position=x,
+        proxy=x,
+        desired=zero,
+        rendered=zero,
+        tensions=tensions,
+        feasible=False,
+        in_contact=False,
+    )
 
 
 class ServoGroup:
@@ -716,6 +780,7 @@ class ServoGroup:
         self.recorder = recorder
         self.periods = periods or PeriodRing()
         self.stats = LoopStats()
+        self.work = WorkTally()
         self.stop_event = threading.Event()
         self.halted = False  # set by `halt`, from a signal handler
         self.thread: threading.Thread | None = None
@@ -765,10 +830,12 @@ class ServoGroup:
         self._spin_s = spin_margin_s(self.stats.priority)
         stage_sums = [dict.fromkeys(STAGES, 0.0) for _ in self.loops]
         tally = PeriodTally(self.period)
+        self.work = WorkTally()
         opened: list[ServoLoop] = []
         with realtime_section():
             try:
                 for loop in self.loops:
+                    loop.prepare()  # before the device's watchdog runs: it takes milliseconds
                     loop.device.open()
                     opened.append(loop)
                     loop.pipeline.reset(loop.scene.start)
@@ -801,12 +868,15 @@ class ServoGroup:
             self.periods.add(start)
             t = self.t = start - t0
             for loop, stage_sum in zip(self.loops, stage_sums, strict=True):
+                a = clock()
                 loop.tick(t, stage_sum)
+                loop.work.add(clock() - a)
             stats.ticks += 1
             self.interfere(t)
             self.record()
             if self.after_tick is not None:
                 self.after_tick(self)
+            self.work.add(clock() - start)
             deadline += period
             if clock() > deadline:
                 stats.missed += 1
@@ -818,10 +888,10 @@ class ServoGroup:
     def _ended(self) -> bool:
         """Whether a device ended the run (a lost link, one that keeps faulting): the run's
         figures say which and why."""
-        labels = device_labels(self.names)
-        for loop, label in zip(self.loops, labels, strict=True):
+        for k, loop in enumerate(self.loops):
             st = loop.stats
             if st.link_lost or st.gave_up:
+                label = device_labels(self.names)[k]
                 self.stats.link_lost, self.stats.gave_up = st.link_lost, st.gave_up
                 self.stats.message = f"{label}: {st.message}" if label else st.message
                 return True
@@ -835,6 +905,8 @@ class ServoGroup:
             s.jitter_p50_ms = tally.jitter_percentile_ms(50)
             s.jitter_p99_ms = tally.jitter_percentile_ms(99)
             s.over_two_periods = tally.over_budget
+        s.tick_p50_us = self.work.percentile_us(50)
+        s.tick_p99_us = self.work.percentile_us(99)
         for loop, stage_sum in zip(self.loops, stage_sums, strict=True):
             loop.summarise(s.ticks, stage_sum)
         every = {k: sum(sums[k] for sums in stage_sums) for k in STAGES}
@@ -856,12 +928,11 @@ class ServoGroup:
 
     def interfere(self, t: float) -> None:
         """This tick's clearance between every pair of devices (world frame), m
-        (`device_clearances`; NaN for a device alone)."""
+        (`device_clearances`, compiled; NaN for a device alone)."""
         a = time.perf_counter()
-        tips = [None if loop.state is None else loop.state.step.position for loop in self.loops]
+        tips = [loop.position for loop in self.loops]
         bases = [self._bases(k) for k in range(len(self.loops))]
-        clearance, worst, parts = device_clearances(bases, tips, self.fingertip_radius_m)
-        self.clearance = [c if c < math.inf else math.nan for c in clearance]
+        self.clearance, worst, parts = clearances(bases, tips, self.fingertip_radius_m)
         self.closest_m = min(self.closest_m, worst)
         if worst < self.clearance_m:
             self.too_close_ticks += 1

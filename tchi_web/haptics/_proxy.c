@@ -18,6 +18,8 @@
 #include <math.h>
 #include <stdint.h>
 
+#include "_proxy_api.h"
+
 /* The tolerances (ON_FACE_M, PLANE_M, BARY_TOL, GRID_PAD_M) are tchi_web.haptics.mesh's,
  * given to the kernel when it is built: one definition, in Python, with its reasons. */
 #define MAX_MET 1024
@@ -697,6 +699,27 @@ static PyTypeObject KernelType = {
     .tp_methods = Kernel_methods,
 };
 
+/* ------------------------------------------------------- the C interface (_proxy_api.h) */
+
+static void api_constrain(PyObject *kernel, const double p[3], const double x[3], double goal[3],
+                          int64_t faces[4], int *n_faces) {
+    V3 g = constrain((const Kernel *)kernel, (V3){p[0], p[1], p[2]}, (V3){x[0], x[1], x[2]},
+                     faces, n_faces);
+    goal[0] = g.x;
+    goal[1] = g.y;
+    goal[2] = g.z;
+}
+
+static void api_arrays(PyObject *kernel, const double **face_data, const int64_t **faces,
+                       Py_ssize_t *n_faces) {
+    const Kernel *k = (const Kernel *)kernel;
+    *face_data = k->fd;
+    *faces = k->f;
+    *n_faces = k->nf;
+}
+
+static TchiProxyAPI proxy_api = {TCHI_PROXY_API_VERSION, &KernelType, api_constrain, api_arrays};
+
 static struct PyModuleDef proxy_module = {
     .m_base = PyModuleDef_HEAD_INIT,
     .m_name = "_proxy",
@@ -711,6 +734,12 @@ PyMODINIT_FUNC PyInit__proxy(void) {
     Py_INCREF(&KernelType);
     if (PyModule_AddObject(m, "Kernel", (PyObject *)&KernelType) < 0) {
         Py_DECREF(&KernelType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    PyObject *capsule = PyCapsule_New(&proxy_api, "tchi_web.haptics._proxy._C_API", NULL);
+    if (!capsule || PyModule_AddObject(m, "_C_API", capsule) < 0) {
+        Py_XDECREF(capsule);
         Py_DECREF(m);
         return NULL;
     }

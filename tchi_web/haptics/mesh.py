@@ -67,6 +67,8 @@ both faces, so a cast along an edge cannot slip between them."""
 GRID_PAD_M = 1e-8
 """Faces' boxes are widened this much (m) when bucketed, so rounding at a cell's side cannot
 hide a face from a cast (the compiled kernel widens its cells alike)."""
+CONTAINS_TOL = 1e-9
+"""Barycentric slack (dimensionless) of `MeshIndex.contains`: the friction anchor's test."""
 KERNEL_TOLERANCES = (ON_FACE_M, PLANE_M, BARY_TOL, GRID_PAD_M)
 """What the compiled kernel is given: it defines no tolerance of its own."""
 MAX_CONSTRAINT_STEPS = 64
@@ -422,7 +424,7 @@ class MeshIndex:
         f = self.face_data[face]
         u = f[4] * q[0] + f[5] * q[1] + f[6] * q[2] - f[7]
         v = f[8] * q[0] + f[9] * q[1] + f[10] * q[2] - f[11]
-        return u >= -1e-9 and v >= -1e-9 and u + v <= 1.0 + 1e-9
+        return u >= -CONTAINS_TOL and v >= -CONTAINS_TOL and u + v <= 1.0 + CONTAINS_TOL
 
     def shading_lists(self, crease_angle_deg: float) -> tuple[list, list]:
         """`corner_normals` and `creases` as nested lists (the proxy's per-tick lookups on

@@ -43,13 +43,14 @@ __all__ = [
     "another_finger",
 ]
 
-_EPS = 1e-12
+TOUCH_EPS_M = 1e-12
+"""A goal closer than this to the device point (m) is a touch-down at rest, not a contact."""
 ON_EDGE = 1e-9
 """A barycentric weight this small (dimensionless) puts the proxy on the opposite edge."""
-_LIFT = 1e-7
+LIFT_M = 1e-7
+"""The proxy is kept this far (m) outside its faces, so a path never starts on a vertex."""
 RELAXATION_S = 0.15
 """Boggy tissue's relaxation time τ (its Maxwell arm's damper over its spring), s."""
-"""The proxy is kept this far (m) outside its faces, so a path never starts on a vertex."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -554,7 +555,7 @@ class ProxyMesh:
         self.faces = faces
         dx, dy, dz = goal[0] - x[0], goal[1] - x[1], goal[2] - x[2]
         depth = math.sqrt(dx * dx + dy * dy + dz * dz)
-        if not faces or depth < _EPS:
+        if not faces or depth < TOUCH_EPS_M:
             self.proxy = goal
             self.stuck = bool(faces)  # a fingertip touches down at rest
             return _free(x) if not faces else Contact((0.0, 0.0, 0.0), goal, False, face=faces[-1])
@@ -594,7 +595,7 @@ class ProxyMesh:
         k = self.stiffness
         tx, ty, tz = proxy[0] - goal[0], proxy[1] - goal[1], proxy[2] - goal[2]
         force = (magnitude * ns[0] + k * tx, magnitude * ns[1] + k * ty, magnitude * ns[2] + k * tz)
-        self.proxy = (proxy[0] + _LIFT * n[0], proxy[1] + _LIFT * n[1], proxy[2] + _LIFT * n[2])
+        self.proxy = (proxy[0] + LIFT_M * n[0], proxy[1] + LIFT_M * n[1], proxy[2] + LIFT_M * n[2])
         return Contact(force, proxy, True, depth, layer, face)
 
     def _shaded_normal(self, face: int, weights: Vec3, n: Vec3) -> Vec3:
