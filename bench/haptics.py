@@ -5,10 +5,12 @@ rubbed, then a sweep down the midline) the way the servo loop does (`realtime_se
 objects frozen, young garbage collected between ticks) and prints the median, p99 and max of
 the contact step (`HapticPipeline.contact`: the proxy and the tissue force) and of the whole
 pipeline step (contact, then `map_force` and the tick's record), in contact and over every
-tick. Baselines, on the same contact points of the same session in the same process, one point
-per call: the closest-point queries of open3d (`RaycastingScene.compute_closest_points`),
+tick; then the compiled pipeline step (`CompiledPipeline`: the same contact and map in the
+servo tick's C code, one call) on the same session, checked against the Python one.
+Baselines, on the same contact points of the same session in the same process, one point per
+call: the closest-point queries of open3d (`RaycastingScene.compute_closest_points`),
 python-fcl (`distance` to a BVH), libigl (a prebuilt `AABB`) and trimesh, each printed as a
-ratio to the steps (install them with ``pip install -e .[bench]``; a missing one is skipped).
+ratio to each step (install them with ``pip install -e .[bench]``; a missing one is skipped).
 Then the proxy's distance error against exact closest points, fast slides over a sphere, and the
 tissue along the midline.
 
@@ -28,6 +30,7 @@ import numpy as np
 import trimesh
 from timing import per_call_us
 
+from tchi_web.devices.compiled import CompiledPipeline
 from tchi_web.devices.realtime import realtime_section
 from tchi_web.haptics.mesh import MeshIndex
 from tchi_web.haptics.render import Friction, ProxyMesh
@@ -57,6 +60,35 @@ def run(pipeline: HapticPipeline, t: np.ndarray, positions: np.ndarray):
             contact_us[i], step_us[i] = t1 - t0, t2 - t0
             touching[i], feasible[i], depth[i] = step.in_contact, step.feasible, step.depth
     return touching, feasible, depth, contact_us / 1e3, step_us / 1e3
+
+
+def run_compiled(scene, t: np.ndarray, positions: np.ndarray):
+    """The session through the compiled pipeline (`CompiledPipeline`: the servo tick's contact
+    and map in C, as the compiled tick runs them, without the link): (contact flags, step µs
+    per call), and how many steps' tensions differ from the Python pipeline's by over 1e-12 N."""
+    compiled, python = CompiledPipeline(scene), HapticPipeline(load_scene(SCENES / "back.toml"))
+    compiled.step(0.0, positions[0])  # configured, its regions set: c.step is the tick's call
+    compiled.reset(positions[0])
+    python.reset(positions[0])
+    n = len(t)
+    touching, step_us = np.zeros(n, bool), np.empty(n)
+    clock = time.perf_counter_ns
+    c = compiled.c
+    differ = 0
+    with realtime_section():
+        for i, (ti, p) in enumerate(zip(t.tolist(), positions.tolist(), strict=True)):
+            if gc.get_count()[0] > 200:
+                gc.collect(0)
+            x = (p[0], p[1], p[2])
+            t0 = clock()
+            c.step(ti, x)
+            step_us[i] = (clock() - t0) / 1e3
+            touching[i] = compiled.row[17] != 0.0
+            reference = python.step(ti, x).tensions
+            differ += (
+                max(abs(a - b) for a, b in zip(compiled.row[13:16], reference, strict=True)) > 1e-12
+            )
+    return touching, step_us, differ
 
 
 def floor_us(n: int, busy_us: float) -> np.ndarray:
@@ -190,6 +222,13 @@ def main() -> None:
     print(f"  every tick ({len(t)}): {figures(contact_us)}")
     print(f"pipeline step (contact, map_force, record), in contact: {figures(step_us[contact])}")
     print(f"  every tick: {figures(step_us)} (targets: p99 < 100 µs, no tick > 300 µs)")
+    run_compiled(load_scene(SCENES / "back.toml"), t[:2000], positions[:2000])  # warm-up
+    c_contact, c_us, differ = run_compiled(load_scene(SCENES / "back.toml"), t, positions)
+    print(
+        f"compiled pipeline step (contact and map in C, one call), in contact "
+        f"({c_contact.sum()} ticks): {figures(c_us[c_contact])}; every tick: {figures(c_us)}; "
+        f"{differ} of {len(t)} steps' tensions differ from the Python pipeline's by over 1e-12 N"
+    )
     floor = floor_us(len(t), float(np.median(step_us)))
     print(
         f"  ticks over 300 µs: {int(np.sum(step_us > 300))} of {len(t)}; the machine's floor "
@@ -201,15 +240,17 @@ def main() -> None:
     pick = touching[np.linspace(0, len(touching) - 1, args.baseline_points).astype(int)]
     step_med = float(np.median(step_us[contact]))
     contact_med = float(np.median(contact_us[contact]))
+    compiled_med = float(np.median(c_us[c_contact]))
     print(
         f"closest-point queries on {len(pick)} of the session's contact points, one per call "
-        "(ratio = the library's median / the step's median; >= 1 means the step is as fast):"
+        "(ratio = the library's median / the step's median, in contact; >= 1 means the step is "
+        "as fast; target for the compiled step: >= 2, half a python-fcl query):"
     )
     for name, us in baselines(skin, positions[pick]).items():
         med = float(np.median(us))
         print(
             f"  {name}: {figures(us)} -> contact step {med / contact_med:.2f}x, pipeline step "
-            f"{med / step_med:.2f}x"
+            f"{med / step_med:.2f}x, compiled pipeline step {med / compiled_med:.2f}x"
         )
 
     frictionless = load_scene(SCENES / "back.toml")

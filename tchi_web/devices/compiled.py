@@ -90,8 +90,7 @@ def _spec(renderer: ProxyMesh | PlaneWall | Corner) -> tuple:
         return ("corner", _wall(renderer.walls[0]), _wall(renderer.walls[1]))
     r = renderer
     shading = r.shading
-    corner = r.index.corner_normals(r.crease_angle_deg) if shading else None
-    creased = r.index.creases(r.crease_angle_deg) if shading else None
+    corner, creased = r.index.shading_arrays(r.crease_angle_deg) if shading else (None, None)
     tissue = r.tissue
     return (
         "mesh",

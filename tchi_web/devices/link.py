@@ -232,6 +232,7 @@ class LinkDevice(HapticDevice):
         self._last_arrival = 0.0
         self._offset_us: int | None = None
         self._seq = 0
+        self._opened = False
         self.wire: Link | None = None
         if compiled and isinstance(transport, UdpTransport):
             host, port = transport.peer or ("", 0)
@@ -254,12 +255,17 @@ class LinkDevice(HapticDevice):
 
     def open(self, timeout_s: float = 2.0) -> None:
         """ENABLE until the first sample; then up to `INFO_WAIT_S` for DEVICE_INFO, which is
-        checked against the scene (`adopt_device_info`: a mismatch raises `DeviceError`)."""
+        checked against the scene (`adopt_device_info`: a mismatch raises `DeviceError`).
+        Opening an open link does nothing: a second ENABLE, and the wait for its answer, would
+        leave the other devices of a group without commands for that long (their watchdogs
+        trip at 20 ms)."""
+        if self._opened:
+            return
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             self._send(MessageType.ENABLE)
             self.command([self.limits.t_min] * 3)
-            time.sleep(0.01)
+            time.sleep(0.005)
             if self.read() is not None:
                 self._status.link_ok = True
                 break
@@ -272,6 +278,7 @@ class LinkDevice(HapticDevice):
             self.read()
         if self.info is not None:
             self._adopt(self.info)
+        self._opened = True
 
     def _adopt(self, info: DeviceInfo) -> None:
         hardware, limits, adopted = adopt_device_info(
@@ -314,6 +321,7 @@ class LinkDevice(HapticDevice):
         )
 
     def close(self) -> None:
+        self._opened = False
         self.command([self.limits.t_min] * 3)
         self._send(MessageType.DISABLE)
         self.transport.close()

@@ -45,6 +45,10 @@ SPIN_MARGIN_FIFO_S = 0.00015
 """Spin before a deadline under SCHED_FIFO, s: the OS then wakes a thread within ~0.1 ms."""
 SPIN_MARGIN_NORMAL_S = 0.0006
 """Spin before a deadline without it, s: ordinary sleeps overshoot by up to ~0.5 ms."""
+SPIN_SHARE = 0.25
+"""The most of a period the loop spins (at 4 kHz 62.5 µs of 250): a thread under SCHED_FIFO that
+spins most of every period uses up the kernel's real-time budget (sched_rt_runtime_us, 95% of
+each second) and is then stopped for the rest of the second, 50 ms."""
 SLEEP_MIN_S = 0.0001
 """A sleep shorter than this (s) is not worth the system call: spin instead."""
 GC_SLACK_S = 0.0008
@@ -79,9 +83,11 @@ def priority_granted(priority: str) -> bool:
     return priority.startswith("SCHED_FIFO")
 
 
-def spin_margin_s(priority: str) -> float:
-    """How long to spin before each deadline (s) for the priority the thread got."""
-    return SPIN_MARGIN_FIFO_S if priority_granted(priority) else SPIN_MARGIN_NORMAL_S
+def spin_margin_s(priority: str, period_s: float = 1e-3) -> float:
+    """How long to spin before each deadline (s) for the priority the thread got, at most
+    `SPIN_SHARE` of the loop's period (s)."""
+    margin = SPIN_MARGIN_FIFO_S if priority_granted(priority) else SPIN_MARGIN_NORMAL_S
+    return min(margin, SPIN_SHARE * period_s)
 
 
 def wait_until(deadline: float, spin_s: float) -> None:

@@ -787,7 +787,7 @@ class ServoGroup:
         self.after_tick: Callable[[ServoGroup], None] | None = None  # e.g. publish the state
         self.t = 0.0
         """The last tick's time, s from the start of the run (the rows' clock)."""
-        self._spin_s = spin_margin_s("normal")
+        self._spin_s = spin_margin_s("normal", self.period)
         self.clearance = [math.nan] * len(self.loops)
         """Each device's least distance to another device's cables this tick, m (NaN alone)."""
         self.closest_m = math.inf
@@ -827,15 +827,16 @@ class ServoGroup:
         command t_min and close them all; returns the run's `LoopStats` (each device's are its
         loop's `ServoLoop.stats`). The periods are measured between tick starts."""
         self.stats.priority = realtime_priority()
-        self._spin_s = spin_margin_s(self.stats.priority)
+        self._spin_s = spin_margin_s(self.stats.priority, self.period)
         stage_sums = [dict.fromkeys(STAGES, 0.0) for _ in self.loops]
         tally = PeriodTally(self.period)
         self.work = WorkTally()
         opened: list[ServoLoop] = []
         with realtime_section():
             try:
+                for loop in self.loops:  # before any device's watchdog runs: it takes ms
+                    loop.prepare()
                 for loop in self.loops:
-                    loop.prepare()  # before the device's watchdog runs: it takes milliseconds
                     loop.device.open()
                     opened.append(loop)
                     loop.pipeline.reset(loop.scene.start)

@@ -16,6 +16,7 @@ and every tick's force goes through the feasibility filter as on the real device
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from collections.abc import Callable
@@ -92,15 +93,31 @@ def scripted_target(
     if script == "trajectory" and trajectory is not None:
         times, points = trajectory
         duration = float(times[-1] - times[0])
+        ts = [float(v) for v in times]
+        ps: list[Vec3] = [(float(p[0]), float(p[1]), float(p[2])) for p in points]
 
         def follow(t: float) -> Vec3:
+            """The path at ``t`` (s), linear between its samples (as np.interp, on floats:
+            the emulator calls this at the firmware's rate)."""
             if repeat and duration > 0.0:
-                t = times[0] + (t - times[0]) % duration
-            x, y, z = (float(np.interp(t, times, points[:, k])) for k in range(3))
-            return x, y, z
+                t = ts[0] + (t - ts[0]) % duration
+            j = bisect.bisect_right(ts, t) - 1
+            if j < 0:
+                return ps[0]
+            if j >= len(ts) - 1:
+                return ps[-1]
+            a, b = ps[j], ps[j + 1]
+            w = (t - ts[j]) / (ts[j + 1] - ts[j])
+            return (a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]))
 
         return follow
     raise DeviceError(f"unknown script {script!r}: use hold, push or palpate")
+
+
+STEP_DIGITS = 6
+"""A substep is rounded to 1 µs (10⁻⁶ s), so an emulator stepping by the time that passed
+reuses a few hundred transitions instead of computing one per tick."""
+TRANSITIONS_KEPT = 4096
 
 
 class FingerPhysics:
@@ -139,9 +156,10 @@ class FingerPhysics:
         self.friction = friction_n
         self.substep = substep
         self._step_key: tuple[float, ...] = ()
+        self._transitions: dict[tuple[float, ...], tuple[float, ...]] = {}
         self._step: tuple[float, ...] = ()
         self.applied = np.full(3, limits.t_min)
-        self.home = np.asarray(hardware.home_lengths_m)
+        self.home = tuple(float(v) for v in hardware.home_lengths_m)
         self._held: Vec3 | None = None
 
     def set_tensions(self, tensions: VecLike) -> bool:
@@ -165,8 +183,13 @@ class FingerPhysics:
     def _transition(self, h: float) -> tuple[float, ...]:
         """The exact step of m x'' + b x' + k x = u over ``h`` s with u held (zero-order
         hold): x1 = p00 x + p01 v + g0 u, v1 = p10 x + p11 v + g1 u, from the matrix
-        exponential of the augmented system (scaling and squaring of its Taylor series)."""
+        exponential of the augmented system (scaling and squaring of its Taylor series).
+        Kept per step length (`TRANSITIONS_KEPT` of them): an emulator steps by the time that
+        really passed, a few lengths over and over."""
         key = (h, self.m, self.k, self.b)
+        kept = self._transitions.get(key)
+        if kept is not None:
+            return kept
         if self._step_key != key:
             m, k, b = self.m, self.k, self.b
             M = np.array([[0.0, 1.0, 0.0], [-k / m, -b / m, 1.0 / m], [0.0, 0.0, 0.0]]) * h
@@ -180,6 +203,9 @@ class FingerPhysics:
                 E = E @ E
             self._step_key = key
             self._step = (E[0, 0], E[0, 1], E[1, 0], E[1, 1], E[0, 2], E[1, 2])
+            if len(self._transitions) >= TRANSITIONS_KEPT:
+                self._transitions.clear()
+            self._transitions[key] = self._step
         return self._step
 
     def step(self, dt: float) -> None:
@@ -188,7 +214,7 @@ class FingerPhysics:
         over each substep. An explicit integrator (semi-implicit Euler at 0.5 ms) made the
         sampled wall look stable at twice the stiffness Colgate's bound allows."""
         n = max(1, math.ceil(dt / self.substep - 1e-9))
-        h = dt / n
+        h = round(dt / n, STEP_DIGITS)
         p00, p01, p10, p11, g0, g1 = self._transition(h)
         x, v = self.x.tolist(), self.v.tolist()
         t1, t2, t3 = self.applied.tolist()
@@ -218,8 +244,18 @@ class FingerPhysics:
 
     @property
     def counts(self) -> tuple[int, int, int]:
-        c = self.hardware.counts_from_lengths(self.lengths)
-        return int(c[0]), int(c[1]), int(c[2])
+        """The encoder counts of the finger's cable lengths (`HardwareSpec.counts_from_lengths`
+        on floats: the emulator reads them at the firmware's rate)."""
+        x, y, z = self.x.tolist()
+        lx, lz = self.geometry.lx, self.geometry.lz
+        lengths = (
+            math.sqrt((x + lx) ** 2 + y * y + z * z),
+            math.sqrt(x * x + y * y + z * z),
+            math.sqrt(x * x + y * y + (z + lz) ** 2),
+        )
+        step = self.hardware.metres_per_count
+        h = self.home
+        return tuple(round((lengths[i] - h[i]) / step) for i in range(3))  # type: ignore[return-value]
 
 
 class SimulatedDevice(HapticDevice):

@@ -432,9 +432,19 @@ class MeshIndex:
         index."""
         cache = self.__dict__.setdefault("_shading_lists", {})
         if crease_angle_deg not in cache:
+            normals, creases = self.shading_arrays(crease_angle_deg)
+            cache[crease_angle_deg] = (normals.tolist(), creases.tolist())
+        return cache[crease_angle_deg]
+
+    def shading_arrays(self, crease_angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+        """`corner_normals` (F, 3, 3) and `creases` (F, 3) at ``crease_angle_deg``, computed
+        once per angle and shared (read-only) by every renderer of this index (the compiled
+        servo tick copies them)."""
+        cache = self.__dict__.setdefault("_shading_arrays", {})
+        if crease_angle_deg not in cache:
             cache[crease_angle_deg] = (
-                self.corner_normals(crease_angle_deg).tolist(),
-                self.creases(crease_angle_deg).tolist(),
+                self.corner_normals(crease_angle_deg),
+                self.creases(crease_angle_deg),
             )
         return cache[crease_angle_deg]
 
