@@ -32,7 +32,7 @@ from tchi_web.devices.protocol import (
     f32,
     now_us,
 )
-from tchi_web.devices.realtime import EMULATOR_PRIORITY, realtime_priority
+from tchi_web.devices.realtime import EMULATOR_PRIORITY, realtime_priority, realtime_section
 from tchi_web.devices.simulated import FingerPhysics
 from tchi_web.devices.uri import Transport
 
@@ -152,7 +152,7 @@ class DeviceEmulator:
             status |= Status.SATURATED
         sample = Sample(
             self.physics.counts,
-            tuple(self.physics.applied.tolist()),
+            self.physics.applied_n,
             age_us,
             status,
             self.faults,
@@ -163,8 +163,15 @@ class DeviceEmulator:
                 self._monitor_sock.sendto(data, self.monitor)
 
     def serve(self) -> None:
-        """Run until `stop_event` is set or `halt` is called (by SIGTERM/SIGINT in the CLI)."""
+        """Run until `stop_event` is set or `halt` is called (by SIGTERM/SIGINT in the CLI),
+        as the servo loop runs (`realtime_section`: what is loaded is frozen, so the
+        collector never scans it: a full collection of the scene's objects stopped the
+        emulator for some 40 ms, a lost link to a host at 4 kHz)."""
         realtime_priority(EMULATOR_PRIORITY)
+        with realtime_section():
+            self._serve()
+
+    def _serve(self) -> None:
         next_tick = time.monotonic()
         last = next_tick
         while not (self.halted or self.stop_event.is_set()):

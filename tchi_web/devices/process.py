@@ -7,7 +7,7 @@ registered device schemes or object types in the parent (extensions).
 
 What goes between the two:
 
-- **every tick**, the child publishes each device's row into shared memory (`STATE_DTYPE`: the
+- **every tick** (at most `PUBLISH_HZ` times a second), the child publishes each device's row into shared memory (`STATE_DTYPE`: the
   recording's `COLUMNS` plus the device's figures and the trial's `ContactMetrics`) and the
   loop's (`LOOP_DTYPE`), each behind a `Seqlock`, and the tick start times into a
   `PeriodRing`;
@@ -113,6 +113,10 @@ POINTS = 64
 candidate sites, or an exam's segments and sides (18 x 3)."""
 COMMAND_POLL_TICKS = 20
 """The child takes queued commands every this many ticks (20 ms at 1 kHz)."""
+PUBLISH_HZ = 1000.0
+"""The child publishes the rows at most this often (every tick up to 1 kHz, every fourth at
+4 kHz): the parent reads them 40 times a second, and at 4 kHz writing them every tick cost the
+loop 30 µs of its 250."""
 READ_PATIENCE_S = 0.002
 """A reader retries a row the writer is busy with for up to this long (s), then keeps the last
 consistent row it read."""
@@ -581,15 +585,19 @@ class _ChildSide:
         self.objects = ["", *(o.name for o in group.scene.objects)]
         self._points = np.zeros((6, POINTS))  # touched, pressed, first, peak near, over, impulse
         self.reported = ""  # the recording's failure last told to the parent
+        self.publish_every = max(1, round(1.0 / (PUBLISH_HZ * group.period)))
+        """The rows go to the parent every this many ticks (every tick up to `PUBLISH_HZ`)."""
 
     def after_tick(self, group: ServoGroup) -> None:
-        if group.stats.ticks % COMMAND_POLL_TICKS == 0:
+        ticks = group.stats.ticks
+        if ticks % self.publish_every == 0:
+            self.publish(running=True)
+        if ticks % COMMAND_POLL_TICKS == 0:
             self.watch.check(group)
             if group.stats.record_error != self.reported:
                 self.reported = group.stats.record_error
                 self.replies.put(("record", self.reported))
             self._take_commands()
-        self.publish(running=True)
 
     def _take_commands(self) -> None:
         group = self.group

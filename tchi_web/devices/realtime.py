@@ -45,8 +45,8 @@ SPIN_MARGIN_FIFO_S = 0.00015
 """Spin before a deadline under SCHED_FIFO, s: the OS then wakes a thread within ~0.1 ms."""
 SPIN_MARGIN_NORMAL_S = 0.0006
 """Spin before a deadline without it, s: ordinary sleeps overshoot by up to ~0.5 ms."""
-SPIN_SHARE = 0.25
-"""The most of a period the loop spins (at 4 kHz 62.5 µs of 250): a thread under SCHED_FIFO that
+SPIN_SHARE = 0.15
+"""The most of a period the loop spins (at 4 kHz 37.5 µs of 250): a thread under SCHED_FIFO that
 spins most of every period uses up the kernel's real-time budget (sched_rt_runtime_us, 95% of
 each second) and is then stopped for the rest of the second, 50 ms."""
 SLEEP_MIN_S = 0.0001

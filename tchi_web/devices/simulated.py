@@ -148,8 +148,8 @@ class FingerPhysics:
         substep: float = 5e-4,
     ):
         self.geometry, self.hardware, self.limits = geometry, hardware, limits
-        self.x = np.array(start, dtype=float)
-        self.v = np.zeros(3)
+        self._x = [float(start[0]), float(start[1]), float(start[2])]
+        self._v = [0.0, 0.0, 0.0]
         self.t = 0.0
         self.target = target
         self.m, self.k, self.b = finger_mass, finger_stiffness, finger_damping
@@ -158,19 +158,48 @@ class FingerPhysics:
         self._step_key: tuple[float, ...] = ()
         self._transitions: dict[tuple[float, ...], tuple[float, ...]] = {}
         self._step: tuple[float, ...] = ()
-        self.applied = np.full(3, limits.t_min)
+        self.applied_n: Vec3 = (limits.t_min, limits.t_min, limits.t_min)
+        """The tensions the mechanism applies, N (the commanded ones, clamped)."""
         self.home = tuple(float(v) for v in hardware.home_lengths_m)
         self._held: Vec3 | None = None
 
+    @property
+    def x(self) -> np.ndarray:
+        """The fingertip, (3,) m (a copy: assign a new one to move it)."""
+        return np.array(self._x)
+
+    @x.setter
+    def x(self, position: VecLike) -> None:
+        self._x = [float(position[0]), float(position[1]), float(position[2])]
+
+    @property
+    def v(self) -> np.ndarray:
+        """The fingertip's velocity, (3,) m/s (a copy: assign a new one to change it)."""
+        return np.array(self._v)
+
+    @v.setter
+    def v(self, velocity: VecLike) -> None:
+        self._v = [float(velocity[0]), float(velocity[1]), float(velocity[2])]
+
+    @property
+    def applied(self) -> np.ndarray:
+        """`applied_n` as an array, (3,) N."""
+        return np.array(self.applied_n)
+
     def set_tensions(self, tensions: VecLike) -> bool:
-        """Apply commanded tensions, clamped to the mechanism's limits; True if clamped."""
-        t = np.asarray(tensions, dtype=float)
-        if t.shape != (3,) or not np.all(np.isfinite(t)):
-            self.applied = np.full(3, self.limits.t_min)
+        """Apply commanded tensions, clamped to the mechanism's limits; True if clamped. On
+        floats: the emulator applies every command at the firmware's rate."""
+        lo, hi = self.limits.t_min, self.limits.t_max
+        try:
+            t = [float(tensions[0]), float(tensions[1]), float(tensions[2])]
+        except (TypeError, ValueError, IndexError):
+            t = [math.nan]
+        if len(tensions) != 3 or not all(math.isfinite(v) for v in t):
+            self.applied_n = (lo, lo, lo)
             return True
-        clamped = np.clip(t, self.limits.t_min, self.limits.t_max)
-        self.applied = clamped
-        return bool(np.any(clamped != t))
+        c = [min(max(v, lo), hi) for v in t]
+        self.applied_n = (c[0], c[1], c[2])
+        return c != t
 
     def hold_target(self, position: VecLike | None) -> None:
         """Override the scripted target with a fixed point (a drag), or None to release."""
@@ -216,8 +245,8 @@ class FingerPhysics:
         n = max(1, math.ceil(dt / self.substep - 1e-9))
         h = round(dt / n, STEP_DIGITS)
         p00, p01, p10, p11, g0, g1 = self._transition(h)
-        x, v = self.x.tolist(), self.v.tolist()
-        t1, t2, t3 = self.applied.tolist()
+        x, v = list(self._x), list(self._v)
+        t1, t2, t3 = self.applied_n
         k, fc = self.k, self.friction
         for _ in range(n):
             goal = self._held if self._held is not None else self.target(self.t + h)
@@ -236,7 +265,7 @@ class FingerPhysics:
                 )
             if x[1] < 0.01:  # the finger cannot pass the base plane
                 x[1], v[1] = 0.01, max(v[1], 0.0)
-        self.x, self.v = np.array(x), np.array(v)
+        self._x, self._v = x, v
 
     @property
     def lengths(self) -> np.ndarray:
@@ -246,7 +275,7 @@ class FingerPhysics:
     def counts(self) -> tuple[int, int, int]:
         """The encoder counts of the finger's cable lengths (`HardwareSpec.counts_from_lengths`
         on floats: the emulator reads them at the firmware's rate)."""
-        x, y, z = self.x.tolist()
+        x, y, z = self._x
         lx, lz = self.geometry.lx, self.geometry.lz
         lengths = (
             math.sqrt((x + lx) ** 2 + y * y + z * z),
@@ -292,7 +321,7 @@ class SimulatedDevice(HapticDevice):
             seq=self._seq,
             counts=counts,
             lengths=tuple(lengths.tolist()),
-            applied=tuple(p.applied.tolist()),
+            applied=p.applied_n,
             status=Status.ENABLED | Status.CALIBRATED,
             faults=Fault.NONE,
             command_age_s=p.t - self._last_command,
@@ -325,8 +354,8 @@ class SimulatedDevice(HapticDevice):
         self.geometry = self.physics.geometry = geometry
 
     def place_finger(self, position: VecLike) -> None:
-        self.physics.x = np.array([float(c) for c in position[:3]])
-        self.physics.v[:] = 0.0
+        self.physics.x = position
+        self.physics.v = (0.0, 0.0, 0.0)
 
 
 def scene_target(
