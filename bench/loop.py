@@ -6,11 +6,11 @@ wall scene (the emulated user pushing into the wall), then the haptic back (the 
 student palpating the 12 candidate sites and the midline, over and over), then the back with
 the observer the app's servo process feeds every tick (the training's `ContactMetrics`). Each
 runs twice in this process: ticking in one compiled call per device (`CompiledTick`), then in
-Python (`ServoLoop(compiled=False)`, the reference), and prints for each: achieved rate, period
-jitter p50/p99, periods over two periods, missed deadlines, link counters, the mean time per
-stage, the median and 99th percentile of one device's tick (its stages, `ServoLoop.work`) and
-of the whole tick (every device's and the group's: the clearance check, the wait's
-bookkeeping), and the compiled tick's median as a ratio to the Python one's.
+Python (`ServoLoop(compiled=False)` on the Python link: the reference), and prints for each:
+achieved rate, period jitter p50/p99, periods over two periods, missed deadlines, link counters,
+the mean time per stage, the median and 99th percentile of one device's tick (its stages,
+`ServoLoop.work`) and of the whole tick (every device's and the group's: the clearance check,
+the wait's bookkeeping), and the compiled tick's median as a ratio to the Python one's.
 
 Then two fingers: the two-thumb scene, one emulator per thumb (each palpating its side of the
 spine), first the left thumb's device alone, then both in one servo group: rate, periods over
@@ -107,6 +107,15 @@ def listening(emulator: subprocess.Popen) -> str:
     return emulator.stdout.readline().strip().removeprefix("listening on ")  # type: ignore[union-attr]
 
 
+def device(uri: str, scene, rate_hz: float, compiled: bool):
+    """The device at ``uri``; ``compiled=False`` keeps the Python link too (its decoder and
+    sequence tracker: the whole reference path)."""
+    d = open_device(uri, scene, rate_hz=rate_hz)
+    if not compiled:
+        d.wire = None  # type: ignore[attr-defined]
+    return d
+
+
 def how(loops: list[ServoLoop]) -> str:
     """How the loops ticked."""
     whys = {loop.compiled_why for loop in loops}
@@ -149,12 +158,13 @@ def run_two(seconds: float, floor: float, rate_hz: float, compiled: bool) -> flo
     try:
         uris = [listening(e) for e in emulators]
         view = world.for_device(names[0])
-        alone = ServoLoop(open_device(uris[0], view), view, rate_hz=rate_hz, compiled=compiled)
+        alone = ServoLoop(device(uris[0], view, rate_hz, compiled), view, rate_hz=rate_hz,
+                          compiled=compiled)  # fmt: skip
         one = ServoGroup([alone]).run(seconds)
         print(f"{name}, {names[0]} alone ({seconds:g} s at {rate_hz:g} Hz over UDP):")
         timing(one, floor, [alone], rate_hz)
         loops = [
-            ServoLoop(open_device(u, v), v, rate_hz=rate_hz, compiled=compiled)
+            ServoLoop(device(u, v, rate_hz, compiled), v, rate_hz=rate_hz, compiled=compiled)
             for u, v in zip(uris, world.views(), strict=True)
         ]
         group = ServoGroup(loops)
@@ -199,7 +209,8 @@ def run(
     try:
         uri = listening(emulator)
         scene = load_scene(SCENES / scene_name)
-        loop = ServoLoop(open_device(uri, scene), scene, rate_hz=rate_hz, compiled=compiled)
+        loop = ServoLoop(device(uri, scene, rate_hz, compiled), scene, rate_hz=rate_hz,
+                         compiled=compiled)  # fmt: skip
         if observe:  # as the app's servo process does: the trial's metrics from every tick
             sites = scene.anatomy.sites if scene.anatomy is not None else {}
             points = np.array([s["skin"] for s in sites.values()], dtype=float).reshape(-1, 3)

@@ -76,12 +76,13 @@ def phase(app: TchiApp, seconds: float, floor: float) -> dict[str, float]:
     before = process.stats
     time.sleep(seconds)
     after = process.stats
-    periods = process.recent_periods(seconds)
+    periods = process.recent_periods(seconds)  # the ring holds the last 15 s at 4 kHz
     period = process.period
     ticks = after.ticks - before.ticks
     over = float(np.mean(periods > 2 * period))
     jitter = np.abs(periods - period) * 1e3
     return {
+        "window_s": float(periods.sum()),
         "rate_hz": len(periods) / periods.sum(),
         "missed": after.missed - before.missed,
         "ticks": ticks,
@@ -94,11 +95,13 @@ def phase(app: TchiApp, seconds: float, floor: float) -> dict[str, float]:
 
 def say(name: str, f: dict, rate_hz: float) -> None:
     missed = f["missed"] / max(f["ticks"], 1)
+    rate = f["rate_hz"]
     print(
-        f"  {name}: rate {f['rate_hz']:.2f} Hz ({100 * (f['rate_hz'] / rate_hz - 1):+.3f}% of "
-        f"{rate_hz:g} Hz; target within 1%), missed deadlines {f['missed']} of {f['ticks']} "
-        f"({100 * missed:.3f}%; target <= 1%), periods over two periods {100 * f['over']:.3f}% "
-        f"(target <= 0.1%; {f['floor_ratio']}), jitter p50 {f['jitter_p50_ms']:.4f} ms, p99 "
+        f"  {name}: rate {rate:.2f} Hz over its last {f['window_s']:.1f} s "
+        f"({100 * (rate / rate_hz - 1):+.3f}% of {rate_hz:g} Hz; target within 1%), missed "
+        f"deadlines {f['missed']} of {f['ticks']} ({100 * missed:.3f}%; target <= 1%), periods "
+        f"over two periods {100 * f['over']:.3f}% of that window (target <= 0.1%; "
+        f"{f['floor_ratio']}), jitter p50 {f['jitter_p50_ms']:.4f} ms, p99 "
         f"{f['jitter_p99_ms']:.4f} ms"
     )
 

@@ -16,9 +16,12 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from walls import boundary
+from walls import OSCILLATING_M, boundary
 
 from tchi_web.design import Design, stable_stiffness
+
+PUSH_N = 6.0
+"""The pressing finger's force on the wall, N (its 300 N/m hold 20 mm past the wall)."""
 
 
 def main() -> None:
@@ -43,7 +46,16 @@ def main() -> None:
         )
     print("the rate: observed boundary at 4 kHz over the one at 1 kHz (the bound's ratio: 4)")
     for b in (2.0, 4.0, 8.0):
-        print(f"  b {b:4.1f} N·s/m: {observed[b, 4000.0] / observed[b, 1000.0]:.2f}")
+        bound = stable_stiffness(Design(damping_ns_per_m=b, rate_hz=4000.0))
+        assert bound is not None
+        depth = PUSH_N / bound  # the finger's depth into a wall at the bound, m
+        unresolved = (
+            f" (unresolved: at the bound the finger is {1e6 * depth:.0f} µm deep, under the "
+            f"{1e6 * OSCILLATING_M:.0f} µm swing that marks an unstable wall)"
+            if depth < OSCILLATING_M
+            else ""
+        )
+        print(f"  b {b:4.1f} N·s/m: {observed[b, 4000.0] / observed[b, 1000.0]:.2f}{unresolved}")
 
 
 if __name__ == "__main__":

@@ -208,6 +208,24 @@ def postgres_url():
         shutil.rmtree(folder, ignore_errors=True)
 
 
+@pytest.fixture(scope="session")
+def firmware(tmp_path_factory) -> str:
+    """The C firmware's POSIX UDP harness, built with the system's cc as its README says."""
+    cc = shutil.which("cc")
+    if cc is None:
+        pytest.fail("no C compiler (apt-get install build-essential)")
+    out = tmp_path_factory.mktemp("firmware") / "tchi-fw"
+    src = ROOT / "firmware"
+    build = subprocess.run(
+        [cc, "-O2", "-std=c99", "-Wall", "-Wextra", "-Werror", "-o", str(out),
+         str(src / "tchi_device.c"), str(src / "posix_udp.c"), "-lm"],
+        capture_output=True,
+        text=True,
+    )  # fmt: skip
+    assert build.returncode == 0, build.stderr
+    return str(out)
+
+
 @pytest.fixture
 def emulator():
     """``emulator(*args)`` starts ``tchi-web emulate`` (a `processes.Emulator`), killed after

@@ -18,6 +18,25 @@ from pathlib import Path
 from conftest import ROOT
 
 
+def firmware_args(scene, *extra: str) -> list[str]:
+    """The C firmware harness's options for a loaded scene (one device's view): its geometry,
+    its start in the device's frame, its hardware and limits."""
+    hw, lim = scene.hardware, scene.limits
+    start = scene.placement.to_device(scene.start)
+    return [
+        "--lx", repr(scene.geometry.lx),
+        "--lz", repr(scene.geometry.lz),
+        "--start", ",".join(repr(float(v)) for v in start),
+        "--home", ",".join(repr(v) for v in hw.home_lengths_m),
+        "--counts-per-turn", str(hw.counts_per_turn),
+        "--gear", repr(hw.gear_ratio),
+        "--radius", repr(hw.pulley_radius_m),
+        "--t-min", repr(lim.t_min),
+        "--t-max", repr(lim.t_max),
+        *extra,
+    ]  # fmt: skip
+
+
 def tchi(*args, **kwargs):
     return subprocess.Popen(
         [sys.executable, "-m", "tchi_web", *args],

@@ -17,10 +17,13 @@ from __future__ import annotations
 
 import math
 import socket
+import subprocess
 import time
 
 import numpy as np
+import pytest
 import trimesh
+from processes import finish, firmware_args, last_json, tchi
 
 from tchi_web.core import inverse_kinematics
 from tchi_web.core.placement import device_clearances
@@ -38,7 +41,7 @@ from tchi_web.devices.protocol import (
     encode,
     now_us,
 )
-from tchi_web.devices.registry import parse_device_uri
+from tchi_web.devices.registry import open_device, parse_device_uri
 from tchi_web.devices.servo import STAGES, ServoLoop
 from tchi_web.devices.transports import UdpTransport
 from tchi_web.haptics.findings import Finding
@@ -424,3 +427,104 @@ def test_the_compiled_crc_and_clearances_equal_the_python_ones():
         c_each, c_worst, c_parts = _servo.clearances(bases, tips, 0.008)
         assert c_worst == worst and c_parts == parts
         np.testing.assert_array_equal(c_each, np.where(np.isinf(each), np.nan, each))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["emulator", "firmware"])
+def test_the_two_thumb_back_holds_4_khz(kind, emulator, firmware):
+    """``tchi-web run --scene back_two_thumbs.toml --rate 4000`` for 3 s against two devices
+    at 4 kHz (two emulators palpating each its side, or two C firmware harnesses): every tick
+    of the run ticked (no link lost), no watchdog tripped, the rate within 1%, missed deadlines
+    under 1%, each device ticking in one compiled call."""
+    world = load_scene(SCENES / "back_two_thumbs.toml")
+    names = list(world.device_names)
+    devices, procs = [], []
+    for name in names:
+        if kind == "emulator":
+            scene = str(SCENES / "back_two_thumbs.toml")
+            e = emulator("--listen", "udp://127.0.0.1:0", "--scene", scene, "--device", name,
+                         "--script", "palpate", "--rate", "4000")  # fmt: skip
+            uri = e.uri
+        else:
+            view = world.for_device(name)
+            args = firmware_args(view, "--rate", "4000")
+            p = subprocess.Popen([firmware, "--listen", "127.0.0.1:0", *args],
+                                 stdout=subprocess.PIPE, text=True)  # fmt: skip
+            procs.append(p)
+            uri = p.stdout.readline().strip().removeprefix("listening on ")  # type: ignore[union-attr]
+        devices += ["--device", f"{name}={uri}"]
+    try:
+        run = tchi("run", "--scene", str(SCENES / "back_two_thumbs.toml"), *devices,
+                   "--rate", "4000", "--duration", "3", "--json")  # fmt: skip
+        rc, out, err = finish(run, timeout=60)
+    finally:
+        for p in procs:
+            p.terminate()
+            p.wait(10)
+    assert rc == 0, err
+    summary = last_json(out)
+    assert summary["ticks"] == 12000 and not summary["link_lost"]
+    assert summary["rate_hz"] == pytest.approx(4000.0, rel=0.01)
+    assert summary["missed"] <= 120
+    for name in names:
+        device = summary["devices"][name]
+        assert device["faults"] == [] and device["recoveries"] == 0, (name, device)
+        assert device["stage_us"]["tick"] > 0.0  # the compiled call ticked
+
+
+def test_at_4_khz_the_loop_spins_a_bounded_share_and_publishes_at_1_khz():
+    """The wait before a deadline spins at most 15% of a period (a SCHED_FIFO thread that spins
+    most of every period uses up the kernel's real-time budget and is stopped 50 ms); the servo
+    process (a real `LoopProcess` on the simulated device) writes its rows every fourth tick at
+    4 kHz, every tick at 1 kHz: its shared row's sequence (two steps a write) against its
+    ticks."""
+    from tchi_web.devices.process import LoopProcess
+    from tchi_web.devices.realtime import SPIN_MARGIN_FIFO_S, spin_margin_s
+
+    assert spin_margin_s("SCHED_FIFO 40", 1e-3) == SPIN_MARGIN_FIFO_S  # 1 kHz as before
+    assert spin_margin_s("SCHED_FIFO 40", 1 / 4000) == pytest.approx(0.15 / 4000)
+    assert spin_margin_s("normal", 1 / 4000) == pytest.approx(0.15 / 4000)
+    for rate, every in ((4000.0, 4), (1000.0, 1)):
+        process = LoopProcess(SCENES / "wall.toml", {"tchi": "sim"}, rate_hz=rate)
+        process.start()
+        try:
+            deadline = time.monotonic() + 60
+            while process.stats.ticks < 200 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            process.stop()
+            ticks = process.stats.ticks
+            writes = process._shared.states[0].sequence.value // 2
+        finally:
+            process.stop()
+        assert ticks >= 200
+        assert ticks // every <= writes <= ticks // every + 1, (rate, ticks, writes)
+
+
+def test_opening_an_open_link_sends_nothing(emulator):
+    """A group reopening a device that ``run`` opened would leave the others without commands
+    for its wait (their watchdogs trip at 20 ms): the second open sends no frame."""
+    e = emulator("--listen", "udp://127.0.0.1:0", "--scene", str(SCENES / "wall.toml"))
+    scene = load_scene(SCENES / "wall.toml")
+    link = open_device(e.uri, scene)
+    assert isinstance(link, LinkDevice) and link.wire is not None
+    link.open()
+    sent = link.wire.seq_out
+    assert sent >= 2  # ENABLE and a command at least
+    link.open()
+    assert link.wire.seq_out == sent
+    link.close()
+
+
+def test_a_long_window_of_the_period_ring_leaves_the_slots_being_written():
+    """The Loop panel's and the benches' window over the tick-start ring: at 4 kHz 20 s is more
+    than the ring holds; the window stops `RING_SLACK` short of the slots the writer is about
+    to overwrite, so every period read is one the loop ran (it read minus the window once)."""
+    from tchi_web.devices.realtime import RING_SLACK, RING_TICKS, PeriodRing
+
+    ring = PeriodRing()
+    period = 1 / 4000
+    for k in range(RING_TICKS + 20000):
+        ring.add(k * period)
+    periods = ring.recent_periods(20.0, period)
+    assert len(periods) == RING_TICKS - RING_SLACK - 1
+    np.testing.assert_allclose(periods, period, rtol=1e-6)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import signal
 import socket
 import subprocess
@@ -17,6 +16,7 @@ import time
 import numpy as np
 import pytest
 from conftest import ROOT
+from processes import firmware_args
 
 from tchi_web.devices import DeviceEmulator, FingerPhysics, UdpTransport
 from tchi_web.devices.conformance import run_checks
@@ -35,53 +35,6 @@ from tchi_web.haptics.scene import load_scene
 WALL = str(ROOT / "scenes" / "wall.toml")
 
 
-@pytest.fixture(scope="session")
-def firmware(tmp_path_factory) -> str:
-    """The C firmware's POSIX UDP harness, built with the system's cc as its README says."""
-    cc = shutil.which("cc")
-    if cc is None:
-        pytest.fail("no C compiler (apt-get install build-essential)")
-    out = tmp_path_factory.mktemp("firmware") / "tchi-fw"
-    src = ROOT / "firmware"
-    build = subprocess.run(
-        [
-            cc,
-            "-O2",
-            "-std=c99",
-            "-Wall",
-            "-Wextra",
-            "-Werror",
-            "-o",
-            str(out),
-            str(src / "tchi_device.c"),
-            str(src / "posix_udp.c"),
-            "-lm",
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert build.returncode == 0, build.stderr
-    return str(out)
-
-
-def firmware_args(scene_path: str, *extra: str) -> list[str]:
-    """The harness's options for a scene: its geometry, start, hardware and limits."""
-    scene = load_scene(scene_path)
-    hw, lim = scene.hardware, scene.limits
-    return [
-        "--lx", repr(scene.geometry.lx),
-        "--lz", repr(scene.geometry.lz),
-        "--start", ",".join(repr(float(v)) for v in scene.start),
-        "--home", ",".join(repr(v) for v in hw.home_lengths_m),
-        "--counts-per-turn", str(hw.counts_per_turn),
-        "--gear", repr(hw.gear_ratio),
-        "--radius", repr(hw.pulley_radius_m),
-        "--t-min", repr(lim.t_min),
-        "--t-max", repr(lim.t_max),
-        *extra,
-    ]  # fmt: skip
-
-
 class Device:
     """A reference device in its own process, listening on 127.0.0.1 (port chosen by it)."""
 
@@ -90,7 +43,7 @@ class Device:
             cmd = [sys.executable, "-m", "tchi_web", "emulate", "--listen", "udp://127.0.0.1:0",
                    "--scene", scene]  # fmt: skip
         else:
-            cmd = [firmware, "--listen", "127.0.0.1:0", *firmware_args(scene)]
+            cmd = [firmware, "--listen", "127.0.0.1:0", *firmware_args(load_scene(scene))]
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline().strip()
         assert line.startswith("listening on "), line
@@ -251,7 +204,8 @@ def test_device_info_fills_what_the_scene_leaves_open_and_refuses_a_mismatch(fir
     adopts both (and the t_max they imply); one that sets the radius is refused in one line."""
     d = subprocess.Popen(
         [firmware, "--listen", "127.0.0.1:0",
-         *firmware_args(WALL, "--home", "0.45,0.62,1.01", "--radius", "0.012", "--t-max", "12")],
+         *firmware_args(load_scene(WALL), "--home", "0.45,0.62,1.01", "--radius", "0.012",
+                        "--t-max", "12")],
         stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
     uri = d.stdout.readline().strip().removeprefix("listening on ")
@@ -407,7 +361,7 @@ def test_an_edit_is_a_request_the_device_answers_in_every_page(firmware, make_ap
 
     d = subprocess.Popen(
         [firmware, "--listen", "127.0.0.1:0",
-         *firmware_args(WALL, "--home", "0.45,0.62,1.01", "--radius", "0.012")],
+         *firmware_args(load_scene(WALL), "--home", "0.45,0.62,1.01", "--radius", "0.012")],
         stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
     uri = d.stdout.readline().strip().removeprefix("listening on ")

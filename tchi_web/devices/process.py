@@ -7,9 +7,10 @@ registered device schemes or object types in the parent (extensions).
 
 What goes between the two:
 
-- **every tick** (at most `PUBLISH_HZ` times a second), the child publishes each device's row into shared memory (`STATE_DTYPE`: the
-  recording's `COLUMNS` plus the device's figures and the trial's `ContactMetrics`) and the
-  loop's (`LOOP_DTYPE`), each behind a `Seqlock`, and the tick start times into a
+- **every tick** (at most `PUBLISH_HZ` times a second), the child publishes each device's row
+  into shared memory (`STATE_DTYPE`: the recording's `COLUMNS` plus the device's figures and
+  the trial's `ContactMetrics`) and the loop's (`LOOP_DTYPE`), each behind a `Seqlock`, and
+  the tick start times (every tick) into a
   `PeriodRing`;
 - **commands** go the other way through a queue the child takes every `COMMAND_POLL_TICKS`
   ticks: the whole loop's (`LoopCommand`: `Stop`, `Record`, `SetRegions`, `ResetMetrics`) and

@@ -25,6 +25,7 @@ import numpy as np
 
 __all__ = [
     "EMULATOR_PRIORITY",
+    "RING_SLACK",
     "RING_TICKS",
     "SERVO_PRIORITY",
     "PeriodRing",
@@ -57,7 +58,11 @@ GC_YOUNG_COLLECT_AT = 350
 """Collect generation 0 in the slack once it holds this many new objects: half of Python's
 default threshold (700), so that a tick never reaches the threshold and collects inside."""
 RING_TICKS = 1 << 16
-"""Tick start times kept for the live timing read-outs (65 s at 1 kHz)."""
+"""Tick start times kept for the live timing read-outs (65 s at 1 kHz, 16 s at 4 kHz)."""
+RING_SLACK = 1 << 12
+"""Ring slots a reader leaves unread (1 s at 4 kHz): the writer overwrites the oldest while a
+long window is read (a 20 s window at 4 kHz read the ring whole, its oldest slots already the
+newest: a period of minus the whole window)."""
 OVER_BUDGET_PERIODS = 2
 """A tick period longer than this many nominal periods is over budget (2 ms at 1 kHz)."""
 SWITCH_INTERVAL_S = 0.0005
@@ -222,7 +227,8 @@ class PeriodRing:
         self.buffer[RING_TICKS] = self._count
 
     def recent_periods(self, seconds: float, period_s: float) -> np.ndarray:
-        """Periods between the tick starts of about the last ``seconds`` (s), oldest first."""
+        """Periods between the tick starts of about the last ``seconds`` (s), oldest first; at
+        most `RING_TICKS` - `RING_SLACK` of them (the writer goes on while they are read)."""
         total = int(self.buffer[RING_TICKS])
-        n = min(total, RING_TICKS, int(seconds / period_s) + 1)
+        n = min(total, RING_TICKS - RING_SLACK, int(seconds / period_s) + 1)
         return np.diff(self.buffer[np.arange(total - n, total) % RING_TICKS])
