@@ -121,7 +121,6 @@ typedef struct {
     char error[160];
     PyObject *infos; /* accepted DEVICE_INFO payloads not yet taken by Python */
     uint8_t *slots;  /* one drain's valid frames, SLOT bytes each */
-    int *slot_len;
     uint8_t *batch; /* BATCH datagrams of MAX_FRAME bytes */
     Py_ssize_t info_size; /* DEVICE_INFO's payload, bytes */
     Py_ssize_t directions_at; /* where its three directions (int8, +1 or -1) are */
@@ -292,8 +291,7 @@ static double link_receive(Link *l) {
                 for (int i = 0; i < kept; i++) link_frame(l, l->slots + (size_t)i * SLOT, now);
                 kept = 0;
             }
-            memcpy(l->slots + (size_t)kept * SLOT, buf, (size_t)n);
-            l->slot_len[kept++] = (int)n;
+            memcpy(l->slots + (size_t)kept++ * SLOT, buf, (size_t)n);
         }
         if (got < BATCH) break; /* the queue is empty */
     }
@@ -340,7 +338,6 @@ static void link_command(Link *l, const double t[3]) {
 static void Link_dealloc(Link *self) {
     Py_XDECREF(self->infos);
     PyMem_Free(self->slots);
-    PyMem_Free(self->slot_len);
     PyMem_Free(self->batch);
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
@@ -371,9 +368,8 @@ static int Link_init(Link *self, PyObject *args, PyObject *Py_UNUSED(kwds)) {
     }
     self->infos = PyList_New(0);
     self->slots = PyMem_Malloc((size_t)SLOTS * SLOT);
-    self->slot_len = PyMem_Malloc(sizeof(int) * SLOTS);
     self->batch = PyMem_Malloc((size_t)BATCH * MAX_FRAME);
-    if (!self->infos || !self->slots || !self->slot_len || !self->batch) return PyErr_NoMemory(), -1;
+    if (!self->infos || !self->slots || !self->batch) return PyErr_NoMemory(), -1;
     return 0;
 }
 
@@ -421,12 +417,6 @@ static PyObject *Link_command(Link *self, PyObject *const *args, Py_ssize_t narg
     Py_RETURN_NONE;
 }
 
-static PyObject *Link_restart(Link *self, PyObject *Py_UNUSED(ignored)) {
-    self->has_last = 0;
-    self->n_seen = self->n_missing = 0;
-    Py_RETURN_NONE;
-}
-
 static PyObject *Link_get_error(Link *self, void *Py_UNUSED(closure)) {
     return PyUnicode_FromString(self->error);
 }
@@ -440,8 +430,6 @@ static PyMethodDef Link_methods[] = {
      "send(type, payload): one frame to the device."},
     {"command", (PyCFunction)(void (*)(void))Link_command, METH_FASTCALL,
      "command(t1, t2, t3): a COMMAND of tensions, N."},
-    {"restart", (PyCFunction)Link_restart, METH_NOARGS,
-     "restart(): forget the sequence window (SequenceTracker.restart())."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -456,7 +444,6 @@ static PyMemberDef Link_members[] = {
     {"seq_out", T_LONGLONG, offsetof(Link, seq_out), 0, "the host's frames sent so far"},
     {"last_arrival", T_DOUBLE, offsetof(Link, last_arrival), READONLY,
      "when the newest valid sample arrived, s (time.monotonic)"},
-    {"has_sample", T_INT, offsetof(Link, has_sample), READONLY, NULL},
     {NULL, 0, 0, 0, NULL},
 };
 

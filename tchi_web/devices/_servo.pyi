@@ -22,7 +22,6 @@ class Link:
     jumped: int
     seq_out: int
     last_arrival: float
-    has_sample: int
     error: str
     def __init__(
         self,
@@ -41,7 +40,6 @@ class Link:
     ) -> tuple[float, int, tuple[int, int, int], Vec3, int, int, int] | None: ...
     def send(self, type_: int, payload: bytes, /) -> None: ...
     def command(self, t1: float, t2: float, t3: float, /) -> None: ...
-    def restart(self) -> None: ...
 
 class Tick:
     """One device's servo tick, compiled (see `tchi_web.devices.compiled.CompiledTick`)."""
