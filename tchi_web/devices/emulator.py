@@ -164,9 +164,8 @@ class DeviceEmulator:
 
     def serve(self) -> None:
         """Run until `stop_event` is set or `halt` is called (by SIGTERM/SIGINT in the CLI),
-        as the servo loop runs (`realtime_section`: what is loaded is frozen, so the
-        collector never scans it: a full collection of the scene's objects stopped the
-        emulator for some 40 ms, a lost link to a host at 4 kHz)."""
+        as the servo loop runs (`realtime_section`: what is loaded is frozen, so a collection
+        never scans the scene's objects)."""
         realtime_priority(EMULATOR_PRIORITY)
         with realtime_section():
             self._serve()

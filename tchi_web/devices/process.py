@@ -116,8 +116,8 @@ COMMAND_POLL_TICKS = 20
 """The child takes queued commands every this many ticks (20 ms at 1 kHz)."""
 PUBLISH_HZ = 1000.0
 """The child publishes the rows at most this often (every tick up to 1 kHz, every fourth at
-4 kHz): the parent reads them 40 times a second, and at 4 kHz writing them every tick cost the
-loop 30 µs of its 250."""
+4 kHz): the parent reads them 40 times a second, and at 4 kHz writing them every tick took
+enough of each period to starve two emulators beside it on two cores."""
 READ_PATIENCE_S = 0.002
 """A reader retries a row the writer is busy with for up to this long (s), then keeps the last
 consistent row it read."""
