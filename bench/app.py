@@ -80,9 +80,11 @@ def loop_figures(app: TchiApp, seconds: float, window: float | None = None) -> d
 
 
 def scene_updates(frame: bytes) -> int:
-    """How many new fingertip positions one frame from the server carries."""
+    """How many new fingertip positions (any device's) one frame from the server carries."""
     return sum(
-        1 for m in decode_frame(frame) if m.get("name") == "/tchi/fingertip" and "position" in m
+        1
+        for m in decode_frame(frame)
+        if str(m.get("name", "")).endswith("/fingertip") and "position" in m
     )
 
 

@@ -20,13 +20,11 @@ Run: python bench/rate.py [--rate 4000] [--seconds 20] [--clients 30]
 from __future__ import annotations
 
 import argparse
-import asyncio
 import multiprocessing
 import time
 
 import numpy as np
-import websockets
-from app import decode_frame
+from app import crowd
 from loop import emulate, listening, machine_floor, versus_floor
 
 from tchi_web.app.server import TchiApp
@@ -34,40 +32,6 @@ from tchi_web.app.viewer import free_port
 from tchi_web.haptics.scene import SCENES, load_scene
 
 SCENE = "back_two_thumbs.toml"
-
-
-def fingertips(frame: bytes) -> int:
-    """How many new fingertip positions (any device's) one frame from the server carries."""
-    return sum(
-        1
-        for m in decode_frame(frame)
-        if str(m.get("name", "")).endswith("/fingertip") and "position" in m
-    )
-
-
-async def client(url: str, seconds: float, counts: list[int], index: int) -> None:
-    """One websocket client, speaking viser's protocol and decoding every frame, for
-    ``seconds`` (s) after its first fingertip update (or ``seconds`` after it connected)."""
-    async with websockets.connect(url, max_size=None, subprotocols=["viser-v1.1.1"]) as ws:
-        start = time.monotonic()
-        while time.monotonic() - start < seconds:
-            try:
-                message = await asyncio.wait_for(ws.recv(), timeout=1.0)
-            except TimeoutError:
-                continue
-            if isinstance(message, bytes):
-                counts[index] += fingertips(message)
-
-
-def crowd(url: str, seconds: float, n: int, pipe) -> None:
-    """``n`` clients in this process; sends each one's count of fingertip updates."""
-    counts = [0] * n
-
-    async def run():
-        await asyncio.gather(*(client(url, seconds, counts, i) for i in range(n)))
-
-    asyncio.run(run())
-    pipe.send(counts)
 
 
 def phase(app: TchiApp, seconds: float, floor: float) -> dict[str, float]:
@@ -143,7 +107,7 @@ def main() -> None:
         say(f"{args.clients} clients", phase(app, args.seconds, floor), args.rate)
         counts = here.recv() if here.poll(args.seconds + 30.0) else [0] * args.clients
         clients.join(10)
-        rates = np.array(counts) / (args.seconds + 4.0)
+        rates = np.array(counts) / (args.seconds + 4.0)  # from each client's first update
         print(
             f"  scene updates received per client: min {rates.min():.1f}/s, median "
             f"{np.median(rates):.1f}/s"

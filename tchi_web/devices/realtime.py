@@ -167,13 +167,7 @@ class PeriodTally:
 
     def jitter_percentile_ms(self, q: float) -> float:
         """The q-th percentile of the jitter (the middle of its bin), ms."""
-        rank = q / 100.0 * (self.periods - 1)
-        seen = 0
-        for i, count in enumerate(self.bins):
-            seen += count
-            if seen > rank:
-                return (i + 0.5) * self.BIN_S * 1e3
-        return (self.BINS - 0.5) * self.BIN_S * 1e3
+        return _binned_percentile(self.bins, self.periods, q, self.BIN_S) * 1e3
 
 
 class WorkTally:
@@ -195,13 +189,21 @@ class WorkTally:
 
     def percentile_us(self, q: float) -> float:
         """The q-th percentile of the ticks' work (the middle of its bin), µs; 0 before any."""
-        rank = q / 100.0 * (self.ticks - 1)
-        seen = 0
-        for i, count in enumerate(self.bins):
-            seen += count
-            if seen > rank:
-                return (i + 0.5) * self.BIN_S * 1e6
-        return 0.0
+        if self.ticks == 0:
+            return 0.0
+        return _binned_percentile(self.bins, self.ticks, q, self.BIN_S) * 1e6
+
+
+def _binned_percentile(bins: list[int], count: int, q: float, bin_s: float) -> float:
+    """The q-th percentile of ``count`` values histogrammed in ``bins`` of ``bin_s`` (s): the
+    middle of its bin, s (the last bin's middle when the rank falls past them)."""
+    rank = q / 100.0 * (count - 1)
+    seen = 0
+    for i, n in enumerate(bins):
+        seen += n
+        if seen > rank:
+            return (i + 0.5) * bin_s
+    return (len(bins) - 0.5) * bin_s
 
 
 class PeriodRing:
