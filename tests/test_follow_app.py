@@ -51,7 +51,8 @@ def test_a_student_follows_the_expert_s_ghost_with_guidance(browser, follow_app)
     panel = next(p for p in app.panels[max(app.panels)] if type(p).__name__ == "FollowPanel")
     wait_for(lambda: panel.student.value == "ana", what="the name at the server")
     page.get_by_role("button", name="Follow the expert").click(timeout=60000)
-    wait_for(lambda: follower.following, what="following")
+    # the click reaches the server through a software-rendered page: as patient as the clicks
+    wait_for(lambda: follower.following, timeout=60, what="following")
     link = app.station.devices[0].link
     wait_for(lambda: (g := link.guidance()) and g["asked_ns"] > 0, timeout=30, what="guidance")
     wait_for(lambda: _ghost_visible(page), timeout=60, what="the ghost drawn")
